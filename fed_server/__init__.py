@@ -1,0 +1,1 @@
+"""Federation: round protocol, FedAvg (eq 18), update validation."""

@@ -1,0 +1,1 @@
+"""Tooling around the graph: launcher internals, MCAP recording and replay, reports, benchmarks."""
