@@ -7,6 +7,8 @@ uint64 slot                     # decision slot number, from 0, one per slot_s o
 uint16 warehouse_id             # 1-based warehouse number m
 float32 slot_s                  # slot length [s]
 TaskArrival[] arrivals          # tasks that arrived during the previous slot
+TaskArrival[] waiting           # every waiting task, FCFS order within each kind, arrivals included:
+                                # lets a WMS that missed a report or restarted rebuild its queues
 TaskCompletion[] completions    # tasks finished during the previous slot
 RobotStatus[] robots            # every robot, in fleet order
 uint32 queue_storage            # waiting storage tasks after the arrivals (the sim's own count)

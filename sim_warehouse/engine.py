@@ -1,0 +1,188 @@
+"""The batched warehouse engine: N independent warehouses stepped together with numpy.
+
+N = 1 inside a sim_warehouse node, N in the thousands for training. All warehouses of
+one engine share the layout, fleet size and slot length; speeds and arrival rates may
+differ. One numpy Generator drives the batch, so a trajectory is fixed by (configs, seed).
+
+One slot t, in order:
+  1. the decision: free robots take the next task of the kind they were given (FCFS,
+     over-assignment granted in fleet order; see wms_scheduler.queues);
+  2. each dispatched task gets its service time from the robot's route (layout.route_m)
+     and speed, plus pick-and-place time (or an exponential time of the same mean);
+  3. time advances slot_s; a robot whose task ends within the slot is free at the next
+     decision, so a task occupies its robot for a whole number of slots;
+  4. Poisson storage and retrieval arrivals of the slot join the queues, items uniform
+     over the P x Q blocks, arrival times uniform within the slot.
+Robots start free at the stations' corner and the queues start empty.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from wms_scheduler.queues import RETRIEVAL, STORAGE, Dispatch, TaskQueues
+from wms_scheduler.view import RobotArrays, SlotView, build_view
+
+from . import layout as travel
+from .config import WarehouseConfig
+
+_EPS_S = 1e-9  # a task ending exactly on a slot boundary frees its robot at that boundary
+
+
+class Events(NamedTuple):
+    """Flat event lists of one slot (index arrays into the batch)."""
+
+    arrival_env: np.ndarray
+    arrival_task: np.ndarray
+    arrival_kind: np.ndarray
+    arrival_row: np.ndarray
+    arrival_col: np.ndarray
+    arrival_s: np.ndarray
+    done_env: np.ndarray
+    done_robot: np.ndarray
+    done_task: np.ndarray
+    done_kind: np.ndarray
+    done_service_s: np.ndarray
+    done_wait_s: np.ndarray
+
+
+class StepResult(NamedTuple):
+    dispatch: Dispatch           # what the decision took from the queues
+    queue_after: np.ndarray      # (N, 2) waiting right after the decision (before arrivals)
+    completed: np.ndarray        # (N, 2) storage / retrieval tasks finished during the slot
+    arrivals: np.ndarray         # (N, 2) arrived during the slot
+    events: Events
+
+
+class BatchEngine:
+    def __init__(self, configs: list[WarehouseConfig], seed: int = 0):
+        if not configs:
+            raise ValueError("BatchEngine needs at least one warehouse config")
+        first = configs[0]
+        for c in configs[1:]:
+            if (c.layout, c.n_robots, c.slot_s) != (first.layout, first.n_robots, first.slot_s):
+                raise ValueError("one engine needs one layout, fleet size and slot length; "
+                                 f"{c.name} differs from {first.name}")
+        self.configs = list(configs)
+        self.layout = first.layout
+        self.slot_s = first.slot_s
+        self.n, self.k = len(configs), first.n_robots
+        self.speed = np.stack([c.speeds_mps for c in configs])
+        self.pick_place = np.stack([c.pick_place_s for c in configs])
+        self.type_index = np.stack([c.type_index for c in configs])
+        self.rate = np.stack([c.rate_per_s for c in configs])  # (N, 2) per second
+        self.exponential = np.array([c.service_model == "exponential" for c in configs])
+        storage_fraction = np.array([
+            r[0] / r.sum() if r.sum() > 0 else 0.5 for r in self.rate])
+        mean_route = np.array([travel.mean_route_m(self.layout, p) for p in storage_fraction])
+        # exponential model: the same mean as the long-run route model
+        self.exp_mean_s = mean_route[:, None] / self.speed + self.pick_place
+        self.rng = np.random.default_rng(seed)
+        self.reset()
+
+    # State ------------------------------------------------------------------------
+    def reset(self) -> SlotView:
+        """Empty queues, robots free at the stations; the random stream runs on."""
+        n, k = self.n, self.k
+        self.slot = 0
+        self.queues = TaskQueues(n)
+        self.busy = np.zeros((n, k), bool)
+        self.remaining_s = np.zeros((n, k))
+        self.task_id = np.zeros((n, k), np.int64)
+        self.task_kind = np.zeros((n, k), np.int8)
+        self.service_s = np.zeros((n, k))
+        self.wait_s = np.zeros((n, k))
+        self.row = np.zeros((n, k), np.int16)
+        self.col = np.zeros((n, k), np.int16)
+        self.next_task_id = np.ones(n, np.int64)
+        self.last_arrivals = np.zeros((n, 2), np.int64)
+        self.last_dispatched = np.zeros((n, 2), np.int64)
+        self.last_events = _no_events()
+        return self.view()
+
+    @property
+    def now_s(self) -> float:
+        return self.slot * self.slot_s
+
+    def robots(self) -> RobotArrays:
+        return RobotArrays(~self.busy, self.speed, self.pick_place, self.remaining_s.copy(),
+                           self.row.copy(), self.col.copy())
+
+    def view(self) -> SlotView:
+        return build_view(self.slot, self.now_s, self.queues, self.robots(),
+                          self.last_arrivals, self.last_dispatched)
+
+    # One slot ---------------------------------------------------------------------
+    def step(self, kinds: np.ndarray) -> StepResult:
+        """Apply one decision (N, K) of IDLE/STORAGE/RETRIEVAL and advance one slot."""
+        kinds = np.asarray(kinds)
+        if kinds.shape != (self.n, self.k):
+            raise ValueError(f"action shape {kinds.shape}, expected {(self.n, self.k)}")
+        now = self.now_s
+        # 1. decision
+        d = self.queues.dispatch(kinds, ~self.busy)
+        queue_after = self.queues.length.copy()
+        # 2. service times from the routes
+        go = d.kind != 0
+        route, end_row, end_col = travel.route_m(self.layout, d.kind, self.row, self.col,
+                                                 d.row, d.col)
+        service = route / self.speed + self.pick_place
+        if self.exponential.any():
+            draws = self.rng.exponential(1.0, size=(self.n, self.k)) * self.exp_mean_s
+            service = np.where(self.exponential[:, None], draws, service)
+        self.busy |= go
+        self.remaining_s = np.where(go, service, self.remaining_s)
+        self.service_s = np.where(go, service, self.service_s)
+        self.wait_s = np.where(go, now - d.arrival_s, self.wait_s)
+        self.task_id = np.where(go, d.task_id, self.task_id)
+        self.task_kind = np.where(go, d.kind, self.task_kind)
+        self.row = np.where(go, end_row, self.row).astype(np.int16)
+        self.col = np.where(go, end_col, self.col).astype(np.int16)
+        # 3. time runs one slot
+        self.remaining_s = np.where(self.busy, self.remaining_s - self.slot_s, 0.0)
+        done = self.busy & (self.remaining_s <= _EPS_S)
+        done_env, done_robot = np.nonzero(done)
+        done_kind = self.task_kind[done]
+        completed = np.stack([(done & (self.task_kind == STORAGE)).sum(1),
+                              (done & (self.task_kind == RETRIEVAL)).sum(1)], axis=1)
+        done_fields = (self.task_id[done], done_kind, self.service_s[done], self.wait_s[done])
+        self.busy &= ~done
+        self.remaining_s[done] = 0.0
+        self.task_id[done] = 0
+        self.task_kind[done] = 0
+        # 4. arrivals during the slot
+        arrivals, arrival_fields = self._arrive(now)
+        self.queues.push(*arrival_fields)
+        self.slot += 1
+        self.last_arrivals = arrivals
+        self.last_dispatched = d.counts
+        events = Events(*arrival_fields, done_env, done_robot, *done_fields)
+        self.last_events = events
+        return StepResult(d, queue_after, completed, arrivals, events)
+
+    def _arrive(self, start_s: float):
+        counts = self.rng.poisson(self.rate * self.slot_s)  # (N, 2)
+        total = int(counts.sum())
+        env = np.repeat(np.repeat(np.arange(self.n), 2), counts.ravel())
+        kind = np.repeat(np.tile([STORAGE, RETRIEVAL], self.n), counts.ravel())
+        row = self.rng.integers(1, self.layout.P + 1, size=total)
+        col = self.rng.integers(1, self.layout.Q + 1, size=total)
+        offset = self.rng.random(total) * self.slot_s
+        # FCFS needs each queue's new tasks in time order; group order is (env, kind)
+        order = np.lexsort((offset, kind, env))
+        env, kind, row, col, offset = env[order], kind[order], row[order], col[order], offset[order]
+        # task ids count up per warehouse, in the order the tasks are listed
+        per_env = counts.sum(1)
+        first_of_env = np.repeat(np.cumsum(per_env) - per_env, per_env)
+        task = np.repeat(self.next_task_id, per_env) + np.arange(total) - first_of_env
+        self.next_task_id += per_env
+        return counts, (env, task, kind, row.astype(np.int16), col.astype(np.int16),
+                        start_s + offset)
+
+
+def _no_events() -> Events:
+    e = np.zeros(0, np.int64)
+    f = np.zeros(0)
+    return Events(e, e, e, e, e, f, e, e, e, e, f, f)

@@ -1,0 +1,141 @@
+"""The WMS's two FCFS task queues (storage, retrieval) for N warehouses at once.
+
+Q = Q_I + Q_O evolves by paper eq 10,
+    Q(t+1) = [Q(t) - I(t) - O(t)]^+ + Lambda_I(t+1) + Lambda_O(t+1),
+where we read I(t), O(t) as the storage and retrieval tasks taken from the queues at
+slot t: Q counts tasks waiting for a robot, the quantity eq 7 bounds. The engine keeps
+the true queues with this class and the WMS node keeps its mirror of them with it too,
+so both dispatch by the same rule.
+
+Over-assignment rule: when more free robots ask for a kind than there are waiting tasks
+of that kind, requests are granted in fleet order (robot 0 first); the rest stay idle.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+IDLE, STORAGE, RETRIEVAL = 0, 1, 2  # per-robot action; STORAGE/RETRIEVAL = TaskArrival.KIND_*
+
+
+class Dispatch(NamedTuple):
+    """What one slot's decision took from the queues; arrays are (N, K), per robot."""
+
+    kind: np.ndarray          # granted IDLE/STORAGE/RETRIEVAL
+    task_id: np.ndarray       # 0 where idle
+    row: np.ndarray
+    col: np.ndarray
+    arrival_s: np.ndarray
+    refused: np.ndarray       # (N,) requests not granted: robot busy or queue empty
+
+    @property
+    def counts(self) -> np.ndarray:
+        """(N, 2): I(t) and O(t), the storage and retrieval tasks dispatched."""
+        return np.stack([(self.kind == STORAGE).sum(1), (self.kind == RETRIEVAL).sum(1)], axis=1)
+
+
+class TaskQueues:
+    """Ring buffers of waiting tasks, shape (N, 2 kinds, capacity); grows when full."""
+
+    def __init__(self, n: int, capacity: int = 64):
+        self.n = n
+        self._alloc(capacity)
+        self.head = np.zeros((n, 2), np.int64)  # absolute positions; length = tail - head
+        self.tail = np.zeros((n, 2), np.int64)
+
+    def _alloc(self, capacity: int):
+        self.capacity = capacity
+        shape = (self.n, 2, capacity)
+        self.task_id = np.zeros(shape, np.int64)
+        self.row = np.zeros(shape, np.int16)
+        self.col = np.zeros(shape, np.int16)
+        self.arrival_s = np.zeros(shape, np.float64)
+
+    @property
+    def length(self) -> np.ndarray:
+        """(N, 2) waiting tasks: Q_I, Q_O."""
+        return self.tail - self.head
+
+    def _grow(self, needed: int):
+        capacity = self.capacity
+        while capacity < needed:
+            capacity *= 2
+        old = (self.task_id, self.row, self.col, self.arrival_s)
+        old_capacity = self.capacity
+        pos = self.head[..., None] + np.arange(old_capacity)  # (N, 2, old capacity)
+        self._alloc(capacity)
+        for new, src in zip((self.task_id, self.row, self.col, self.arrival_s), old):
+            new[..., : old_capacity] = np.take_along_axis(src, pos % old_capacity, axis=2)
+        self.tail = self.tail - self.head
+        self.head = np.zeros_like(self.head)
+
+    def push(self, env, task_id, kind, row, col, arrival_s):
+        """Append tasks; for one (env, kind) they must come in arrival order."""
+        env = np.asarray(env, np.int64)
+        if env.size == 0:
+            return
+        q = np.asarray(kind, np.int64) - 1
+        counts = np.zeros((self.n, 2), np.int64)
+        np.add.at(counts, (env, q), 1)
+        needed = int((self.length + counts).max())
+        if needed > self.capacity:
+            self._grow(needed)
+        # rank of each task among the new tasks of its own queue, in the order given
+        group = env * 2 + q
+        order = np.argsort(group, kind="stable")
+        sorted_group = group[order]
+        first = np.searchsorted(sorted_group, sorted_group, side="left")
+        rank = np.empty_like(order)
+        rank[order] = np.arange(order.size) - first
+        slot = (self.tail[env, q] + rank) % self.capacity
+        self.task_id[env, q, slot] = task_id
+        self.row[env, q, slot] = row
+        self.col[env, q, slot] = col
+        self.arrival_s[env, q, slot] = arrival_s
+        self.tail += counts
+
+    def peek(self, depth: int):
+        """The first `depth` waiting tasks of every queue: (task_id, row, col, arrival_s, valid),
+        each (N, 2, depth); invalid entries are zero (arrival_s inf)."""
+        pos = self.head[..., None] + np.arange(depth)
+        valid = pos < self.tail[..., None]
+        idx = pos % self.capacity
+        take = lambda a: np.take_along_axis(a, idx, axis=2)  # noqa: E731
+        arrival = np.where(valid, take(self.arrival_s), np.inf)
+        return (np.where(valid, take(self.task_id), 0), np.where(valid, take(self.row), 0),
+                np.where(valid, take(self.col), 0), arrival, valid)
+
+    def dispatch(self, kinds: np.ndarray, free: np.ndarray) -> Dispatch:
+        """Give each free robot asking for a kind the next task of that kind (FCFS).
+
+        kinds: (N, K) IDLE/STORAGE/RETRIEVAL requests; free: (N, K) bool.
+        """
+        kinds = np.asarray(kinds)
+        asked = (kinds != IDLE)
+        want = np.where(free, kinds, IDLE)
+        rank = np.zeros(want.shape, np.int64)  # 0-based rank among robots asking the same kind
+        granted = np.zeros(want.shape, bool)
+        length = self.length
+        for q, kind in enumerate((STORAGE, RETRIEVAL)):
+            is_kind = want == kind
+            r = np.cumsum(is_kind, axis=1) - 1
+            ok = is_kind & (r < length[:, q : q + 1])
+            rank = np.where(ok, r, rank)
+            granted |= ok
+        kind = np.where(granted, want, IDLE)
+        q = np.clip(kind - 1, 0, 1)
+        env = np.arange(self.n)[:, None]
+        slot = (self.head[env, q] + rank) % self.capacity
+        pick = lambda a: np.where(granted, a[env, q, slot], 0)  # noqa: E731
+        result = Dispatch(
+            kind=kind.astype(np.int8),
+            task_id=pick(self.task_id),
+            row=pick(self.row),
+            col=pick(self.col),
+            arrival_s=np.where(granted, self.arrival_s[env, q, slot], 0.0),
+            refused=(asked & ~granted).sum(1),
+        )
+        self.head += result.counts
+        return result
