@@ -1,0 +1,89 @@
+"""In-process runs: a policy scheduling warehouses on the batched engine, no ROS.
+
+The same core calls as the graph (engine step, view, policy, reward), so a run here and
+a lockstep run over ROS with the same seed give the same trajectory.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from sim_warehouse.config import WarehouseConfig
+from sim_warehouse.engine import BatchEngine
+
+from .policies import Policy
+from .reward import RewardConfig, reward
+from .view import action_mask
+
+
+class SlotRecord(NamedTuple):
+    """One slot of every warehouse, each (N, ...)."""
+
+    queue_after: np.ndarray   # (N, 2) waiting after the decision
+    dispatched: np.ndarray    # (N, 2) I(t), O(t)
+    completed: np.ndarray     # (N, 2)
+    arrivals: np.ndarray      # (N, 2)
+    busy: np.ndarray          # (N,) robots busy after the decision
+    reward: np.ndarray        # (N,)
+
+
+class RunSummary(NamedTuple):
+    """Per warehouse, (N,) arrays."""
+
+    slots: int
+    mean_queue: np.ndarray        # mean tasks waiting after each decision
+    mean_wait_s: np.ndarray       # mean time from arrival to dispatch of dispatched tasks
+    throughput_per_min: np.ndarray
+    utilization: np.ndarray       # fraction of robot-slots busy
+    mean_reward: np.ndarray
+    arrived: np.ndarray
+    completed: np.ndarray
+
+
+def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed: int,
+               reward_cfg: RewardConfig = RewardConfig(), warmup: int = 0,
+               keep_records: bool = False) -> tuple[RunSummary, list[SlotRecord]]:
+    """Run `slots` slots (statistics skip the first `warmup`) from empty warehouses."""
+    engine = BatchEngine(configs, seed=seed)
+    n = engine.n
+    records: list[SlotRecord] = []
+    q_sum = np.zeros(n)
+    r_sum = np.zeros(n)
+    busy_sum = np.zeros(n)
+    wait_sum = np.zeros(n)
+    waits = np.zeros(n)
+    arrived = np.zeros(n, np.int64)
+    done = np.zeros(n, np.int64)
+    view = engine.view()
+    for t in range(slots):
+        step = engine.step(policy(view, action_mask(view)))
+        r = reward(reward_cfg, step.dispatch.counts, step.queue_after)
+        busy = engine.busy.sum(1) + step.completed.sum(1)  # busy during the slot
+        if keep_records:
+            records.append(SlotRecord(step.queue_after, step.dispatch.counts, step.completed,
+                                      step.arrivals, busy, r))
+        if t >= warmup:
+            q_sum += step.queue_after.sum(1)
+            r_sum += r
+            busy_sum += busy
+            go = step.dispatch.kind != 0
+            wait_sum += np.where(go, view.now_s - step.dispatch.arrival_s, 0.0).sum(1)
+            waits += go.sum(1)
+            arrived += step.arrivals.sum(1)
+            done += step.completed.sum(1)
+        view = engine.view()
+    counted = max(slots - warmup, 1)
+    minutes = counted * engine.slot_s / 60
+    summary = RunSummary(
+        slots=counted,
+        mean_queue=q_sum / counted,
+        mean_wait_s=wait_sum / np.maximum(waits, 1),
+        throughput_per_min=done / minutes,
+        utilization=busy_sum / (counted * engine.k),
+        mean_reward=r_sum / counted,
+        arrived=arrived,
+        completed=done,
+    )
+    return summary, records
