@@ -1,1 +1,1 @@
-"""The simulated warehouse: layout and travel (paper eqs 2-6), fleet, arrivals, the batched engine."""
+"""The simulated warehouse: layout and travel (eqs 2-6), fleet, arrivals, the batched engine."""

@@ -169,21 +169,10 @@ class WarehouseConfig:
                     raise ConfigError(f"fleet.counts: {counts}: counts must be integers >= 0")
             fleet = tuple(t for t, c in zip(ftypes, counts) for _ in range(c))
             if not fleet:
-                raise ConfigError(f"fleet.counts: {counts}: zero robots; a warehouse needs at least one")
-        cfg = cls(
-            warehouse_id=_typed(params, "warehouse_id", d.warehouse_id),
-            layout=lay,
-            max_speed_mps=_typed(params, "max_speed_mps", d.max_speed_mps),
-            fleet=fleet,
-            robot_types=types,
-            rate_storage_per_min=_typed(params, "rate_storage_per_min", d.rate_storage_per_min),
-            rate_retrieval_per_min=_typed(params, "rate_retrieval_per_min", d.rate_retrieval_per_min),
-            slot_s=_typed(params, "slot_s", d.slot_s),
-            episode_slots=_typed(params, "episode_slots", d.episode_slots),
-            service_model=_typed(params, "service_model", d.service_model),
-            seed=_typed(params, "seed", d.seed),
-        )
-        return check(cfg)
+                raise ConfigError(f"fleet.counts: {counts}: zero robots; "
+                                  "a warehouse needs at least one")
+        scalars = {k: _typed(params, k, getattr(d, k)) for k in _SCALARS}
+        return check(cls(layout=lay, fleet=fleet, robot_types=types, **scalars))
 
     def to_params(self) -> dict:
         """Flat ROS parameters that :meth:`from_params` turns back into this config."""
@@ -194,10 +183,13 @@ class WarehouseConfig:
         kinds = [t for t in ROBOT_TYPES if t in self.fleet]
         p["fleet.types"] = kinds
         p["fleet.counts"] = [self.fleet.count(t) for t in kinds]
-        for k in ("warehouse_id", "max_speed_mps", "rate_storage_per_min", "rate_retrieval_per_min",
-                  "slot_s", "episode_slots", "service_model", "seed"):
-            p[k] = getattr(self, k)
+        p.update({k: getattr(self, k) for k in _SCALARS})
         return p
+
+
+#: Fields that are one ROS parameter each, under their own name.
+_SCALARS = ("warehouse_id", "max_speed_mps", "rate_storage_per_min", "rate_retrieval_per_min",
+            "slot_s", "episode_slots", "service_model", "seed")
 
 
 def _typed(params: dict, key: str, default):

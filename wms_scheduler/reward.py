@@ -27,7 +27,8 @@ class RewardConfig:
 
     def __post_init__(self):
         if self.kind not in REWARD_KINDS:
-            raise ValueError(f"reward.kind: {self.kind!r}: expected one of {', '.join(REWARD_KINDS)}")
+            raise ValueError(f"reward.kind: {self.kind!r}: "
+                             f"expected one of {', '.join(REWARD_KINDS)}")
         for key in ("k1", "k2"):
             if not getattr(self, key) > 0:
                 raise ValueError(f"reward.{key}: {getattr(self, key)!r}: must be > 0")

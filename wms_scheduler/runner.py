@@ -43,9 +43,10 @@ class RunSummary(NamedTuple):
 
 
 def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed: int,
-               reward_cfg: RewardConfig = RewardConfig(), warmup: int = 0,
+               reward_cfg: RewardConfig | None = None, warmup: int = 0,
                keep_records: bool = False) -> tuple[RunSummary, list[SlotRecord]]:
     """Run `slots` slots (statistics skip the first `warmup`) from empty warehouses."""
+    reward_cfg = reward_cfg or RewardConfig()
     engine = BatchEngine(configs, seed=seed)
     n = engine.n
     records: list[SlotRecord] = []

@@ -1,0 +1,160 @@
+"""One warehouse as the sim_warehouse node runs it: the engine at N = 1, plus checking.
+
+The node turns a :class:`Report` into a WarehouseReport message and an AssignmentArray
+into a list of :class:`Assignment`; everything else happens here, without ROS.
+
+An assignment is refused, with its reason, when its slot is not the current one, its
+robot is unknown, busy or already assigned this slot, its kind is unknown, or its task
+is not waiting or not next in its FCFS queue. Refused assignments leave the robot idle
+and lose nothing: the task stays waiting.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from wms_scheduler.queues import IDLE, RETRIEVAL, STORAGE
+
+from .config import WarehouseConfig
+from .engine import BatchEngine
+
+KIND_NAMES = {STORAGE: "storage", RETRIEVAL: "retrieval"}
+
+
+class Tasks(NamedTuple):
+    """A list of tasks as parallel arrays."""
+
+    task_id: np.ndarray
+    kind: np.ndarray
+    row: np.ndarray
+    col: np.ndarray
+    arrival_s: np.ndarray
+
+
+class Completions(NamedTuple):
+    task_id: np.ndarray
+    kind: np.ndarray
+    robot: np.ndarray
+    service_s: np.ndarray
+    wait_s: np.ndarray
+
+
+class Robots(NamedTuple):
+    """Each (K,), fleet order."""
+
+    type_index: np.ndarray
+    busy: np.ndarray
+    speed_mps: np.ndarray
+    pick_place_s: np.ndarray
+    remaining_s: np.ndarray
+    task_id: np.ndarray
+    row: np.ndarray
+    col: np.ndarray
+
+
+class Report(NamedTuple):
+    """Everything the WMS needs for one slot (one WarehouseReport)."""
+
+    slot: int
+    now_s: float
+    warehouse_id: int
+    slot_s: float
+    arrivals: Tasks
+    waiting: Tasks
+    completions: Completions
+    robots: Robots
+    rejected_total: int
+    missed_total: int
+    rejection_reasons: list[str]
+
+
+class Assignment(NamedTuple):
+    robot: int
+    task_id: int
+    kind: int
+
+
+def waiting_tasks(engine: BatchEngine, env: int = 0) -> Tasks:
+    depth = int(engine.queues.length[env].max())
+    task_id, row, col, arrival_s, valid = engine.queues.peek(max(depth, 1))
+    kind = np.where(valid[env], np.array([[STORAGE], [RETRIEVAL]]), 0)
+    v = valid[env].ravel()
+    return Tasks(task_id[env].ravel()[v], kind.ravel()[v], row[env].ravel()[v],
+                 col[env].ravel()[v], arrival_s[env].ravel()[v])
+
+
+class SimWorld:
+    def __init__(self, cfg: WarehouseConfig):
+        self.cfg = cfg
+        self.engine = BatchEngine([cfg], seed=cfg.seed)
+        self.rejected_total = 0
+        self.missed_total = 0
+        self._reasons: list[str] = []
+
+    @property
+    def slot(self) -> int:
+        return self.engine.slot
+
+    def report(self) -> Report:
+        e = self.engine
+        ev = e.last_events
+        arrivals = Tasks(ev.arrival_task, ev.arrival_kind, ev.arrival_row, ev.arrival_col,
+                         ev.arrival_s)
+        done = Completions(ev.done_task, ev.done_kind, ev.done_robot, ev.done_service_s,
+                           ev.done_wait_s)
+        robots = Robots(e.type_index[0], e.busy[0].copy(), e.speed[0], e.pick_place[0],
+                        e.remaining_s[0].copy(), e.task_id[0].copy(), e.row[0].copy(),
+                        e.col[0].copy())
+        return Report(e.slot, e.now_s, self.cfg.warehouse_id, e.slot_s, arrivals,
+                      waiting_tasks(e), done, robots, self.rejected_total, self.missed_total,
+                      list(self._reasons))
+
+    def check(self, slot: int, assignments: list[Assignment]) -> tuple[np.ndarray, list[str]]:
+        """The kinds (1, K) to step with, and the reasons of every refused assignment."""
+        e = self.engine
+        kinds = np.zeros((1, e.k), np.int8)
+        if slot != e.slot:
+            return kinds, [f"assignments for slot {slot}, but the current slot is {e.slot}"]
+        reasons = []
+        heads = e.queues.peek(e.k)
+        waiting = set(waiting_tasks(e).task_id.tolist())
+        taken = {STORAGE: 0, RETRIEVAL: 0}
+        for a in sorted(assignments, key=lambda a: a.robot):
+            if not 0 <= a.robot < e.k:
+                reasons.append(f"robot {a.robot} unknown (fleet of {e.k})")
+            elif kinds[0, a.robot] != IDLE:
+                reasons.append(f"robot {a.robot} assigned twice")
+            elif e.busy[0, a.robot]:
+                reasons.append(f"robot {a.robot} busy with task {e.task_id[0, a.robot]}")
+            elif a.kind not in KIND_NAMES:
+                reasons.append(f"task {a.task_id}: kind {a.kind} unknown")
+            elif a.task_id not in waiting:
+                reasons.append(f"task {a.task_id} is not waiting")
+            else:
+                q, n = a.kind - 1, taken[a.kind]
+                head_valid = n < e.k and heads[4][0, q, n]
+                expected = int(heads[0][0, q, n]) if head_valid else None
+                if a.task_id != expected:
+                    reasons.append(f"task {a.task_id} is not next in the {KIND_NAMES[a.kind]} "
+                                   f"queue (next is {expected})")
+                else:
+                    kinds[0, a.robot] = a.kind
+                    taken[a.kind] += 1
+        return kinds, reasons
+
+    def apply(self, slot: int, assignments: list[Assignment]) -> list[str]:
+        """Check a decision; step the slot unless it was for another slot. Returns the refusals."""
+        kinds, reasons = self.check(slot, assignments)
+        self.rejected_total += len(reasons) if slot == self.slot else len(assignments)
+        if slot == self.slot:
+            self._reasons = reasons
+            self.engine.step(kinds)
+        return reasons
+
+    def skip(self) -> None:
+        """No decision came in time (lockstep timeout): the slot runs with every robot idle."""
+        self.missed_total += 1
+        self._reasons = []
+        self.engine.step(np.zeros((1, self.engine.k), np.int8))
