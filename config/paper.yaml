@@ -32,18 +32,21 @@
 # Training rates "3, 4 and 5 tasks per minute" read as lambda = lambda_I + lambda_O, split evenly.
 /warehouse_1/**:
   ros__parameters:
+    warehouse_id: 1
     max_speed_mps: 1.5
     rate_storage_per_min: 1.5
     rate_retrieval_per_min: 1.5
     seed: 1
 /warehouse_2/**:
   ros__parameters:
+    warehouse_id: 2
     max_speed_mps: 2.5
     rate_storage_per_min: 2.0
     rate_retrieval_per_min: 2.0
     seed: 2
 /warehouse_3/**:
   ros__parameters:
+    warehouse_id: 3
     max_speed_mps: 3.0
     rate_storage_per_min: 2.5
     rate_retrieval_per_min: 2.5

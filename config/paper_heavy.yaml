@@ -38,18 +38,21 @@
 # tasks/min) give rho = 0.60, 0.48, 0.50, where every sensible policy keeps the queue near 0.
 /warehouse_1/**:
   ros__parameters:
+    warehouse_id: 1
     max_speed_mps: 1.5
     rate_storage_per_min: 2.2
     rate_retrieval_per_min: 2.2
     seed: 1
 /warehouse_2/**:
   ros__parameters:
+    warehouse_id: 2
     max_speed_mps: 2.5
     rate_storage_per_min: 3.7
     rate_retrieval_per_min: 3.7
     seed: 2
 /warehouse_3/**:
   ros__parameters:
+    warehouse_id: 3
     max_speed_mps: 3.0
     rate_storage_per_min: 4.4
     rate_retrieval_per_min: 4.4

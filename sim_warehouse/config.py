@@ -284,8 +284,12 @@ def preset_params(name_or_path: str | Path) -> dict[int, dict]:
     for section, body in doc.items():
         m = _SECTION.match(str(section))
         if m:
+            m_id = int(m.group(1))
             own = _flatten((body or {}).get("ros__parameters", {}))
-            out[int(m.group(1))] = {**shared, "warehouse_id": int(m.group(1)), **own}
+            if own.get("warehouse_id", m_id) != m_id:
+                raise ConfigError(f"{section}: warehouse_id: {own['warehouse_id']!r}: "
+                                  f"differs from the section's warehouse {m_id}")
+            out[m_id] = {**shared, "warehouse_id": m_id, **own}
     if not out:
         raise ConfigError(f"preset: {str(path)!r}: no /warehouse_<m>/** section")
     return dict(sorted(out.items()))

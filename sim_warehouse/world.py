@@ -70,6 +70,14 @@ class Report(NamedTuple):
     rejection_reasons: list[str]
 
 
+class Refusal(NamedTuple):
+    """Why an assignment was refused: a code to count and log by, and a sentence."""
+
+    code: str   # wrong_slot, unknown_robot, assigned_twice, busy_robot, unknown_kind,
+                # not_waiting, not_next
+    text: str
+
+
 class Assignment(NamedTuple):
     robot: int
     task_id: int
@@ -91,7 +99,8 @@ class SimWorld:
         self.engine = BatchEngine([cfg], seed=cfg.seed)
         self.rejected_total = 0
         self.missed_total = 0
-        self._reasons: list[str] = []
+        self._reasons: list[str] = []   # refusals while deciding the current slot
+        self._reported: list[str] = []  # refusals of the slot before, in the next report
 
     @property
     def slot(self) -> int:
@@ -109,52 +118,61 @@ class SimWorld:
                         e.col[0].copy())
         return Report(e.slot, e.now_s, self.cfg.warehouse_id, e.slot_s, arrivals,
                       waiting_tasks(e), done, robots, self.rejected_total, self.missed_total,
-                      list(self._reasons))
+                      list(self._reported))
 
-    def check(self, slot: int, assignments: list[Assignment]) -> tuple[np.ndarray, list[str]]:
+    def check(self, slot: int,
+              assignments: list[Assignment]) -> tuple[np.ndarray, list[Refusal]]:
         """The kinds (1, K) to step with, and the reasons of every refused assignment."""
         e = self.engine
         kinds = np.zeros((1, e.k), np.int8)
         if slot != e.slot:
-            return kinds, [f"assignments for slot {slot}, but the current slot is {e.slot}"]
+            return kinds, [Refusal("wrong_slot", f"{len(assignments)} assignments for slot "
+                                                 f"{slot}, but the current slot is {e.slot}")]
         reasons = []
         heads = e.queues.peek(e.k)
         waiting = set(waiting_tasks(e).task_id.tolist())
         taken = {STORAGE: 0, RETRIEVAL: 0}
         for a in sorted(assignments, key=lambda a: a.robot):
             if not 0 <= a.robot < e.k:
-                reasons.append(f"robot {a.robot} unknown (fleet of {e.k})")
+                reasons.append(Refusal("unknown_robot",
+                                       f"robot {a.robot} unknown (fleet of {e.k})"))
             elif kinds[0, a.robot] != IDLE:
-                reasons.append(f"robot {a.robot} assigned twice")
+                reasons.append(Refusal("assigned_twice", f"robot {a.robot} assigned twice"))
             elif e.busy[0, a.robot]:
-                reasons.append(f"robot {a.robot} busy with task {e.task_id[0, a.robot]}")
+                reasons.append(Refusal("busy_robot",
+                                       f"robot {a.robot} busy with task {e.task_id[0, a.robot]}"))
             elif a.kind not in KIND_NAMES:
-                reasons.append(f"task {a.task_id}: kind {a.kind} unknown")
+                reasons.append(Refusal("unknown_kind", f"task {a.task_id}: kind {a.kind} unknown"))
             elif a.task_id not in waiting:
-                reasons.append(f"task {a.task_id} is not waiting")
+                reasons.append(Refusal("not_waiting", f"task {a.task_id} is not waiting"))
             else:
                 q, n = a.kind - 1, taken[a.kind]
                 head_valid = n < e.k and heads[4][0, q, n]
                 expected = int(heads[0][0, q, n]) if head_valid else None
                 if a.task_id != expected:
-                    reasons.append(f"task {a.task_id} is not next in the {KIND_NAMES[a.kind]} "
-                                   f"queue (next is {expected})")
+                    reasons.append(Refusal("not_next", f"task {a.task_id} is not next in the "
+                                           f"{KIND_NAMES[a.kind]} queue (next is {expected})"))
                 else:
                     kinds[0, a.robot] = a.kind
                     taken[a.kind] += 1
         return kinds, reasons
 
-    def apply(self, slot: int, assignments: list[Assignment]) -> list[str]:
+    def apply(self, slot: int, assignments: list[Assignment]) -> list[Refusal]:
         """Check a decision; step the slot unless it was for another slot. Returns the refusals."""
-        kinds, reasons = self.check(slot, assignments)
-        self.rejected_total += len(reasons) if slot == self.slot else len(assignments)
-        if slot == self.slot:
-            self._reasons = reasons
-            self.engine.step(kinds)
-        return reasons
+        kinds, refusals = self.check(slot, assignments)
+        current = slot == self.slot
+        self.rejected_total += len(refusals) if current else len(assignments)
+        self._reasons += [r.text for r in refusals]
+        if current:
+            self._step(kinds)
+        return refusals
 
     def skip(self) -> None:
         """No decision came in time (lockstep timeout): the slot runs with every robot idle."""
         self.missed_total += 1
-        self._reasons = []
-        self.engine.step(np.zeros((1, self.engine.k), np.int8))
+        self._step(np.zeros((1, self.engine.k), np.int8))
+
+    def _step(self, kinds: np.ndarray) -> None:
+        # the next report carries the refusals gathered while this slot was decided
+        self._reported, self._reasons = self._reasons, []
+        self.engine.step(kinds)

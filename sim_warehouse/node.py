@@ -1,0 +1,121 @@
+"""sim_warehouse node: one simulated warehouse on ROS 2.
+
+Publishes `report` (WarehouseReport) once per slot and applies the `assignments`
+(AssignmentArray) of that slot. Lockstep (default): report slot t, wait for the
+assignments of slot t (`lockstep_timeout_s`, then the slot runs idle and is counted as
+missed), step. Realtime (`lockstep:=false`): a slot every slot_s / realtime_speedup wall
+seconds, with whatever assignments arrived in time. Header stamps carry simulated time.
+
+Before slot 0 it waits until the WMS (and, with `wait_for_recorder`, the recorder) is
+subscribed, so no slot is lost at start-up. With `max_slots` > 0 it exits after that many.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from wms_msgs.msg import AssignmentArray, WarehouseReport
+
+from sim_warehouse.config import ConfigError
+from sim_warehouse.theory import warehouse_analysis
+from sim_warehouse.world import SimWorld
+from wms_tools import qos, ros_convert, ros_params
+from wms_tools.logging_once import OnceLogger
+
+NODE_DEFAULTS = {"lockstep": True, "lockstep_timeout_s": 2.0, "realtime_speedup": 1.0,
+                 "max_slots": 0, "wait_for_recorder": False, "startup_timeout_s": 60.0}
+
+
+class SimWarehouse(Node):
+    def __init__(self):
+        super().__init__("sim_warehouse")
+        self.cfg = ros_params.warehouse_config(self)
+        self.opts = ros_params.declare(self, NODE_DEFAULTS)
+        self.world = SimWorld(self.cfg)
+        self.log = OnceLogger(self.get_logger())
+        for warning in warehouse_analysis(self.cfg)["warnings"]:
+            self.get_logger().warning(warning)
+        self.pub = self.create_publisher(WarehouseReport, "report", qos.SLOT_TOPICS)
+        self.create_subscription(AssignmentArray, "assignments", self.on_assignments,
+                                 qos.SLOT_TOPICS)
+        self.pending: dict[int, AssignmentArray] = {}
+
+    def on_assignments(self, msg: AssignmentArray) -> None:
+        self.pending[msg.slot] = msg
+
+    def publish_report(self) -> None:
+        self.pub.publish(ros_convert.report_to_msg(self.world.report(), self.cfg.name))
+
+    def finish_slot(self) -> None:
+        """Apply the current slot's assignments (or run it idle) and drop stale ones."""
+        slot = self.world.slot
+        for other in [s for s in self.pending if s != slot]:
+            msg = self.pending.pop(other)
+            self.refused(self.world.apply(msg.slot, ros_convert.msg_to_assignments(msg)))
+        msg = self.pending.pop(slot, None)
+        if msg is None:
+            self.world.skip()
+            self.log.warning("missed", f"no assignments for slot {slot}: ran it idle")
+        else:
+            self.refused(self.world.apply(slot, ros_convert.msg_to_assignments(msg)))
+
+    def refused(self, refusals) -> None:
+        for r in refusals:
+            self.log.warning(r.code, f"assignment refused: {r.text}")
+
+    def ready(self) -> bool:
+        ns = self.get_namespace().rstrip("/")
+        readers = 2 if self.opts["wait_for_recorder"] else 1
+        need = {f"{ns}/report": readers, f"{ns}/assignments": readers}
+        if self.opts["wait_for_recorder"]:
+            need[f"{ns}/queue"] = 1
+        return (self.count_publishers(f"{ns}/assignments") >= 1
+                and all(self.count_subscribers(t) >= n for t, n in need.items()))
+
+
+def run(node: SimWarehouse) -> None:
+    start = time.monotonic()
+    while not node.ready():
+        if time.monotonic() - start > node.opts["startup_timeout_s"]:
+            raise TimeoutError("no WMS (or recorder) subscribed within startup_timeout_s")
+        rclpy.spin_once(node, timeout_sec=0.05)
+    node.get_logger().info(f"{node.cfg.name}: starting at slot 0")
+    max_slots, lockstep = node.opts["max_slots"], node.opts["lockstep"]
+    period = node.cfg.slot_s / node.opts["realtime_speedup"]
+    while rclpy.ok() and (max_slots <= 0 or node.world.slot < max_slots):
+        slot = node.world.slot
+        node.publish_report()
+        deadline = time.monotonic() + (node.opts["lockstep_timeout_s"] if lockstep else period)
+        while time.monotonic() < deadline and not (lockstep and slot in node.pending):
+            rclpy.spin_once(node, timeout_sec=max(0.0, deadline - time.monotonic()))
+        node.finish_slot()
+    w = node.world
+    node.get_logger().info(f"{node.cfg.name}: done after {w.slot} slots; "
+                           f"{w.rejected_total} assignments refused, {w.missed_total} slots missed")
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    code = 0
+    try:
+        node = SimWarehouse()
+        run(node)
+    except ConfigError as e:
+        print(f"sim_warehouse: {e}", file=sys.stderr)
+        code = 2
+    except TimeoutError as e:
+        print(f"sim_warehouse: {e}", file=sys.stderr)
+        code = 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

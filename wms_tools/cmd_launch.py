@@ -1,0 +1,71 @@
+"""./wms launch <preset or graph file>: start a whole graph and supervise it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+
+from sim_warehouse.config import ConfigError
+from wms_scheduler.policies import HEURISTICS
+from wms_tools import graph, workspace
+
+
+def new_run_dir(root: Path = workspace.ROOT / "runs") -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    path = root / stamp
+    n = 1
+    while path.exists():
+        n += 1
+        path = root / f"{stamp}-{n}"
+    path.mkdir(parents=True)
+    return path
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="wms launch", description=workspace.COMMANDS["launch"],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="A preset (config/<name>.yaml) gives a sim_warehouse and a wms_scheduler per\n"
+               "warehouse, in namespace /warehouse_<m>, and a recorder. A graph file (.yaml with\n"
+               "'nodes:') lists nodes explicitly. Files land in runs/<UTC time>/: recording.mcap\n"
+               "and logs/<node>.log. Ctrl-C stops every node; exit 1 if a node died.")
+    p.add_argument("graph", help="preset name (paper, paper_heavy) or graph/preset .yaml file")
+    p.add_argument("--slots", type=int, default=0,
+                   help="stop after this many slots (0: run until Ctrl-C)")
+    p.add_argument("--policy", choices=HEURISTICS, help="WMS policy (default: the preset's)")
+    p.add_argument("--out", type=Path, help="run directory (default runs/<UTC time>)")
+    p.add_argument("--no-record", action="store_true", help="no recorder")
+    p.add_argument("--realtime", action="store_true",
+                   help="a slot every slot_s / speedup wall seconds instead of lockstep")
+    p.add_argument("--speedup", type=float, default=1.0, help="realtime speed-up factor")
+    return p
+
+
+def build(args) -> tuple[list[graph.NodeSpec], Path]:
+    out = args.out or new_run_dir()
+    out.mkdir(parents=True, exist_ok=True)
+    path = Path(args.graph)
+    if path.suffix in (".yaml", ".yml") and path.exists() and "nodes" in path.read_text():
+        return graph.load_graph_file(path), out
+    if args.slots < 0:
+        raise ConfigError(f"--slots: {args.slots}: must be >= 0")
+    if not args.speedup > 0:
+        raise ConfigError(f"--speedup: {args.speedup}: must be > 0")
+    record = None if args.no_record else out / "recording.mcap"
+    nodes = graph.graph_from_preset(args.graph, slots=args.slots, policy=args.policy,
+                                    record=record, lockstep=not args.realtime,
+                                    speedup=args.speedup)
+    return nodes, out
+
+
+def main(argv: list[str]) -> int:
+    args = parser().parse_args(argv)
+    try:
+        nodes, out = build(args)
+    except ConfigError as e:
+        print(f"wms launch: {e}", file=sys.stderr)
+        return 2
+    print(f"wms launch: {len(nodes)} nodes, files in {out}", file=sys.stderr)
+    return graph.Supervisor(nodes, out / "logs").run()

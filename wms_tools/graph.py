@@ -1,0 +1,164 @@
+"""Graphs of nodes and the supervisor that runs them (what `ros2 launch` does for us).
+
+A graph is a list of :class:`NodeSpec`. `graph_from_preset` builds the paper graph (a
+sim and a WMS per warehouse, one recorder); a graph file is YAML of the same fields:
+
+    nodes:
+      - {name: sim_1, executable: sim_warehouse, namespace: /warehouse_1,
+         params_file: config/paper.yaml, parameters: {max_slots: 100}}
+
+Each node runs as its own process through the ros2-run lookup, its output in
+<out>/logs/<name>.log. The supervisor stops every node on Ctrl-C or SIGTERM, stops the
+graph when a node dies (exit 1), and when every node marked `until_done` has finished
+(a run of fixed length), stops the rest after a short grace period.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from sim_warehouse.config import ConfigError, preset_params, preset_path
+from wms_tools import workspace
+
+PACKAGE = "fed_wms"
+
+
+@dataclass
+class NodeSpec:
+    name: str
+    executable: str
+    namespace: str = "/"
+    params_file: str | None = None
+    parameters: dict = field(default_factory=dict)
+    until_done: bool = False
+    """the graph's run ends when every node marked so has exited"""
+
+    def command(self) -> list[str]:
+        exe = workspace.find_executable(PACKAGE, self.executable)
+        args = [str(exe), "--ros-args", "-r", f"__ns:={self.namespace}", "-r",
+                f"__node:={self.name}"]
+        if self.params_file:
+            args += ["--params-file", str(self.params_file)]
+        for key, value in self.parameters.items():
+            args += ["-p", f"{key}:={_param_text(value)}"]
+        return args
+
+
+def _param_text(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_param_text(v) for v in value) + "]"
+    return str(value)
+
+
+def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
+                      record: Path | None = None, lockstep: bool = True,
+                      speedup: float = 1.0) -> list[NodeSpec]:
+    """Sim + WMS per warehouse of the preset, and a recorder writing to `record`."""
+    path = preset_path(preset)
+    nodes = []
+    for m in preset_params(path):
+        ns = f"/warehouse_{m}"
+        sim = {"max_slots": slots, "lockstep": lockstep, "realtime_speedup": speedup,
+               "wait_for_recorder": record is not None}
+        nodes.append(NodeSpec("sim_warehouse", "sim_warehouse", ns, str(path), sim,
+                              until_done=True))
+        wms = {"policy": policy} if policy else {}
+        nodes.append(NodeSpec("wms_scheduler", "wms_scheduler", ns, str(path), wms))
+    if record is not None:
+        nodes.insert(0, NodeSpec("recorder", "recorder", "/", None, {"output": str(record)}))
+    return nodes
+
+
+def load_graph_file(path: Path) -> list[NodeSpec]:
+    try:
+        doc = yaml.safe_load(Path(path).read_text())
+        return [NodeSpec(**n) for n in doc["nodes"]]
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as e:
+        raise ConfigError(f"graph file {str(path)!r}: {e}") from None
+
+
+def label(node: NodeSpec) -> str:
+    return (node.namespace.strip("/").replace("/", "_") + "_" + node.name).strip("_")
+
+
+class Supervisor:
+    def __init__(self, nodes: list[NodeSpec], log_dir: Path, env: dict | None = None,
+                 grace_s: float = 1.0, stop_timeout_s: float = 10.0):
+        self.nodes = nodes
+        self.log_dir = log_dir
+        self.env = env or dict(os.environ)
+        self.grace_s = grace_s
+        self.stop_timeout_s = stop_timeout_s
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._stop_requested = False
+
+    def start(self) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        for node in self.nodes:
+            log = open(self.log_dir / f"{label(node)}.log", "wb")
+            # own session: a terminal's Ctrl-C reaches the supervisor, which stops them in order
+            self.procs[label(node)] = subprocess.Popen(
+                node.command(), stdout=log, stderr=subprocess.STDOUT, env=self.env,
+                start_new_session=True)
+            log.close()
+
+    def request_stop(self, *_):
+        self._stop_requested = True
+
+    def run(self) -> int:
+        """Supervise until done, Ctrl-C or a death; 0 when every node ended cleanly."""
+        old = {s: signal.signal(s, self.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            self.start()
+            finishing = [label(n) for n in self.nodes if n.until_done]
+            while not self._stop_requested:
+                dead = {k: p.returncode for k, p in self.procs.items()
+                        if p.poll() is not None and p.returncode != 0}
+                if dead:
+                    for k, rc in dead.items():
+                        print(f"wms launch: node {k} died (exit code {rc}); "
+                              f"its log: {self.log_dir / (k + '.log')}", file=sys.stderr)
+                    self.stop()
+                    return 1
+                if finishing and all(self.procs[k].poll() is not None for k in finishing):
+                    time.sleep(self.grace_s)  # let the recorder take the last messages
+                    break
+                time.sleep(0.1)
+            codes = self.stop()
+            bad = {k: c for k, c in codes.items() if c not in (0, -signal.SIGINT)}
+            for k, c in bad.items():
+                print(f"wms launch: node {k} ended with exit code {c}", file=sys.stderr)
+            return 1 if bad else 0
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    def stop(self) -> dict[str, int]:
+        """SIGINT the nodes, then the recorder (so it sees their last messages); SIGKILL
+        whatever outlives the timeout. Returns every node's exit code."""
+        last = [k for k in self.procs if k.endswith("recorder")]
+        first = [k for k in self.procs if k not in last]
+        for group in (first, last):
+            for k in group:
+                if self.procs[k].poll() is None:
+                    self.procs[k].send_signal(signal.SIGINT)
+            deadline = time.monotonic() + self.stop_timeout_s
+            for k in group:
+                try:
+                    self.procs[k].wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    print(f"wms launch: node {k} did not stop in {self.stop_timeout_s} s: "
+                          "killed", file=sys.stderr)
+                    self.procs[k].kill()
+                    self.procs[k].wait()
+        return {k: p.returncode for k, p in self.procs.items()}
