@@ -1,0 +1,81 @@
+"""Helpers for tests that start real nodes: each graph on its own ROS_DOMAIN_ID."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import subprocess
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from wms_tools import workspace
+
+ROOT = workspace.ROOT
+PAPER = str(ROOT / "config" / "paper.yaml")
+_domains = itertools.count(100 + os.getpid() % 50 * 2)
+
+
+def graph_env() -> dict:
+    """The runtime environment with a domain id no other graph of this run uses."""
+    env = workspace.runtime_env()
+    env["ROS_DOMAIN_ID"] = str(next(_domains) % 230)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    return env
+
+
+def node_command(executable: str, namespace: str = "/warehouse_1", params_file: str = PAPER,
+                 **params) -> list[str]:
+    cmd = [str(ROOT / "wms"), "run", "fed_wms", executable, "--ros-args", "-r",
+           f"__ns:={namespace}"]
+    if params_file:
+        cmd += ["--params-file", params_file]
+    for k, v in params.items():
+        v = str(v).lower() if isinstance(v, bool) else v
+        cmd += ["-p", f"{k.replace('__', '.')}:={v}"]
+    return cmd
+
+
+def start(cmd: list[str], env: dict, log: Path) -> subprocess.Popen:
+    return subprocess.Popen(cmd, env=env, stdout=open(log, "wb"), stderr=subprocess.STDOUT)
+
+
+def stop(*procs: subprocess.Popen, timeout: float = 10) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(2)
+    for p in procs:
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+@contextmanager
+def probe_node(env: dict, name: str = "probe"):
+    """An rclpy node inside the test process, on the graph's domain."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
+    node = rclpy.create_node(name, context=ctx)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    try:
+        yield node, executor
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
+def spin_until(executor, predicate, timeout: float = 20.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        executor.spin_once(timeout_sec=0.05)
+    return predicate()
