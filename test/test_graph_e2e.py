@@ -1,0 +1,63 @@
+"""The whole paper graph, briefly: `./wms launch`, recorded, read back by mcap-ros2-support."""
+
+from __future__ import annotations
+
+import subprocess
+from collections import Counter
+
+import yaml
+from graph_util import ROOT, graph_env
+from mcap.reader import make_reader
+from mcap_ros2.reader import read_ros2_messages
+
+SLOTS = 120
+
+
+def test_launch_paper_records_every_topic(tmp_path):
+    env = graph_env()
+    p = subprocess.run([str(ROOT / "wms"), "launch", "paper", "--slots", str(SLOTS), "--out",
+                        str(tmp_path)], env=env, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr
+    recording = tmp_path / "recording.mcap"
+    counts = Counter()
+    slots = {}
+    for m in read_ros2_messages(str(recording)):
+        counts[m.channel.topic] += 1
+        if m.channel.topic.endswith("/report"):
+            slots.setdefault(m.channel.topic, []).append(m.ros_msg.slot)
+        assert m.schema.name.startswith("wms_msgs/msg/") or m.channel.topic.startswith("/")
+    for w in (1, 2, 3):
+        for topic in ("report", "assignments", "queue"):
+            assert counts[f"/warehouse_{w}/{topic}"] == SLOTS, (topic, counts)
+        assert sorted(slots[f"/warehouse_{w}/report"]) == list(range(SLOTS))
+    with open(recording, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "ros2"
+        schemas = {s.name for s in reader.get_summary().schemas.values()}
+    assert {"wms_msgs/msg/WarehouseReport", "wms_msgs/msg/AssignmentArray",
+            "wms_msgs/msg/QueueState"} <= schemas
+    logs = {f.name for f in (tmp_path / "logs").iterdir()}
+    assert "warehouse_2_sim_warehouse.log" in logs and "recorder.log" in logs
+
+
+def test_launch_exits_nonzero_when_a_node_dies(tmp_path):
+    graph = tmp_path / "graph.yaml"
+    graph.write_text(yaml.safe_dump({"nodes": [
+        {"name": "wms_scheduler", "executable": "wms_scheduler", "namespace": "/warehouse_1",
+         "params_file": str(ROOT / "config" / "paper.yaml")},
+        # a bad value: this node exits 2 at start-up, so the graph must stop with exit 1
+        {"name": "sim_warehouse", "executable": "sim_warehouse", "namespace": "/warehouse_1",
+         "parameters": {"slot_s": -5.0}},
+    ]}))
+    p = subprocess.run([str(ROOT / "wms"), "launch", str(graph), "--out", str(tmp_path)],
+                       env=graph_env(), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1
+    assert "sim_warehouse died (exit code 2)" in p.stderr
+    assert "slot_s: -5.0" in (tmp_path / "logs" / "warehouse_1_sim_warehouse.log").read_text()
+
+
+def test_bad_preset_is_a_one_line_error():
+    p = subprocess.run([str(ROOT / "wms"), "launch", "no_such_preset"], env=graph_env(),
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2
+    assert p.stderr.strip().count("\n") == 0 and "no_such_preset" in p.stderr
