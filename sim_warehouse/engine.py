@@ -80,13 +80,16 @@ class BatchEngine:
         # exponential model: the same mean as the long-run route model
         self.exp_mean_s = mean_route[:, None] / self.speed + self.pick_place
         self.rng = np.random.default_rng(seed)
+        # slot numbers, simulated time and task ids run on across episodes
+        self.slot = 0
+        self.next_task_id = np.ones(self.n, np.int64)
         self.reset()
 
     # State ------------------------------------------------------------------------
     def reset(self) -> SlotView:
-        """Empty queues, robots free at the stations; the random stream runs on."""
+        """Empty queues, robots free at the stations. The random stream, the slot number
+        and the task ids run on, so slots and task ids stay unique within a run."""
         n, k = self.n, self.k
-        self.slot = 0
         self.queues = TaskQueues(n)
         self.busy = np.zeros((n, k), bool)
         self.remaining_s = np.zeros((n, k))
@@ -96,7 +99,6 @@ class BatchEngine:
         self.wait_s = np.zeros((n, k))
         self.row = np.zeros((n, k), np.int16)
         self.col = np.zeros((n, k), np.int16)
-        self.next_task_id = np.ones(n, np.int64)
         self.last_arrivals = np.zeros((n, 2), np.int64)
         self.last_dispatched = np.zeros((n, 2), np.int64)
         self.last_events = _no_events()

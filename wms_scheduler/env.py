@@ -1,0 +1,166 @@
+"""Environments for learning agents.
+
+`WarehouseVecEnv`: N warehouses on one batched engine, the fast path for training.
+`WarehouseEnv`: one warehouse as a Gymnasium environment (passes `check_env`), so other
+RL libraries can use the simulator. `GymVecEnv`: any Gymnasium environments with Discrete
+or MultiDiscrete actions (masks from `info["action_mask"]` when present) behind the same
+batched interface, so the PPO here is not welded to this simulator.
+
+Batched interface: reset() -> (obs, mask); step(actions) -> (obs, mask, reward,
+terminated, truncated, info), with automatic reset; info["final_obs"] holds the last observation of
+the environments that just ended. Masks are (N, dims, max choices) bool.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from sim_warehouse.config import WarehouseConfig
+from sim_warehouse.engine import BatchEngine
+
+from .observation import encode, observation_size
+from .reward import RewardConfig, reward
+from .view import N_ACTIONS, action_mask
+
+
+class WarehouseVecEnv:
+    """Episodes of cfg.episode_slots slots, all warehouses in step; each starts empty."""
+
+    def __init__(self, configs: list[WarehouseConfig], seed: int, observation: str = "paper",
+                 reward_cfg: RewardConfig | None = None):
+        self.configs = configs
+        self.engine = BatchEngine(configs, seed=seed)
+        self.observation = observation
+        self.reward_cfg = reward_cfg or RewardConfig()
+        self.episode_slots = configs[0].episode_slots
+        self.num_envs = self.engine.n
+        self.nvec = [N_ACTIONS] * self.engine.k
+        self.obs_dim = observation_size(observation, self.engine.k)
+        self._episode_start = 0
+
+    def _observe(self):
+        view = self.engine.view()
+        return view, encode(self.observation, view, self.engine.layout), action_mask(view)
+
+    def reset(self):
+        self.engine.reset()
+        self._episode_start = self.engine.slot
+        self.view, obs, mask = self._observe()
+        return obs, mask
+
+    def step(self, actions: np.ndarray):
+        step = self.engine.step(np.asarray(actions, np.int8))
+        r = reward(self.reward_cfg, step.dispatch.counts, step.queue_after)
+        info = {"queue": step.queue_after.sum(1), "dispatched": step.dispatch.counts,
+                "completed": step.completed, "refused": step.dispatch.refused}
+        ended = self.engine.slot - self._episode_start >= self.episode_slots
+        truncated = np.full(self.num_envs, ended)
+        if ended:
+            _, info["final_obs"], _ = self._observe()
+            obs, mask = self.reset()
+        else:
+            self.view, obs, mask = self._observe()
+        return obs, mask, r, np.zeros(self.num_envs, bool), truncated, info
+
+
+class WarehouseEnv(gym.Env):
+    """One warehouse, Gymnasium API. Action: MultiDiscrete([3] * K), per robot idle /
+    storage / retrieval; info["action_mask"] (K, 3) says which are allowed."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, config: WarehouseConfig, observation: str = "paper",
+                 reward_cfg: RewardConfig | None = None):
+        self.config = config
+        self._observation = observation
+        self._reward_cfg = reward_cfg
+        k = config.n_robots
+        self.observation_space = gym.spaces.Box(0.0, np.inf,
+                                                (observation_size(observation, k),), np.float32)
+        self.action_space = gym.spaces.MultiDiscrete([N_ACTIONS] * k)
+        self._env: WarehouseVecEnv | None = None
+
+    def reset(self, *, seed: int | None = None, options=None):
+        super().reset(seed=seed)
+        if self._env is None or seed is not None:
+            s = int(self.np_random.integers(2**31)) if seed is None else seed
+            self._env = WarehouseVecEnv([self.config], s, self._observation, self._reward_cfg)
+        obs, mask = self._env.reset()
+        return obs[0], {"action_mask": mask[0]}
+
+    def step(self, action):
+        obs, _, r, term, trunc, info = self._env.step(np.asarray(action).reshape(1, -1))
+        if trunc[0]:  # Gymnasium leaves the reset to the caller: report the final state
+            obs = info["final_obs"]
+        out = {"action_mask": self._env_mask(), "queue": int(info["queue"][0])}
+        return obs[0], float(r[0]), bool(term[0]), bool(trunc[0]), out
+
+    def _env_mask(self) -> np.ndarray:
+        return action_mask(self._env.engine.view())[0]
+
+    def action_masks(self) -> np.ndarray:
+        """For libraries that ask for masks with a method (sb3-contrib's MaskablePPO)."""
+        return self._env_mask()
+
+
+def _nvec(space: gym.Space) -> list[int]:
+    if isinstance(space, gym.spaces.Discrete):
+        return [int(space.n)]
+    if isinstance(space, gym.spaces.MultiDiscrete):
+        return [int(n) for n in np.asarray(space.nvec).ravel()]
+    raise ValueError(f"action space {space}: only Discrete and MultiDiscrete are supported")
+
+
+class GymVecEnv:
+    """Gymnasium environments stepped one after another behind the batched interface."""
+
+    def __init__(self, envs: list[gym.Env], seed: int = 0):
+        self.envs = envs
+        self.num_envs = len(envs)
+        self.nvec = _nvec(envs[0].action_space)
+        self.discrete = isinstance(envs[0].action_space, gym.spaces.Discrete)
+        self.obs_dim = int(np.prod(envs[0].observation_space.shape))
+        self.seed = seed
+        width = max(self.nvec)
+        self._full = np.zeros((len(self.nvec), width), bool)
+        for i, n in enumerate(self.nvec):
+            self._full[i, :n] = True
+
+    def _mask(self, info: dict) -> np.ndarray:
+        m = info.get("action_mask")
+        if m is None:
+            return self._full
+        m = np.asarray(m, bool).reshape(len(self.nvec), -1)
+        out = np.zeros_like(self._full)
+        out[:, : m.shape[1]] = m
+        return out
+
+    def reset(self):
+        obs, masks = [], []
+        for i, env in enumerate(self.envs):
+            o, info = env.reset(seed=self.seed + i)
+            obs.append(np.ravel(o))
+            masks.append(self._mask(info))
+        return np.stack(obs).astype(np.float32), np.stack(masks)
+
+    def step(self, actions: np.ndarray):
+        obs, rew, term, trunc, masks, final = [], [], [], [], [], {}
+        for i, (env, a) in enumerate(zip(self.envs, actions)):
+            o, r, te, tr, info = env.step(int(a[0]) if self.discrete else np.asarray(a))
+            if te or tr:
+                final[i] = np.ravel(o)
+                o, info = env.reset()
+            obs.append(np.ravel(o))
+            rew.append(r)
+            term.append(te)
+            trunc.append(tr)
+            masks.append(self._mask(info))
+        info = {}
+        if final:
+            fo = np.zeros((self.num_envs, self.obs_dim), np.float32)
+            for i, o in final.items():
+                fo[i] = o
+            info["final_obs"] = fo
+        return (np.stack(obs).astype(np.float32), np.stack(masks), np.asarray(rew, np.float32),
+                np.asarray(term), np.asarray(trunc), info)
