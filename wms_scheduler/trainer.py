@@ -1,0 +1,128 @@
+"""In-process training: one PPO agent per warehouse on the batched engine.
+
+"DL" (the paper's baseline): every warehouse trains its own agent on its own experience.
+Each warehouse gets `envs` parallel copies of itself, stepped together by one engine, and
+the policy forward is batched over them. A checkpoint (after an update) holds the agent
+and the whole environment state, so a resumed run continues exactly as if never stopped.
+"""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sim_warehouse.config import WarehouseConfig
+
+from .env import WarehouseVecEnv
+from .ppo import PPO, PPOConfig
+from .reward import RewardConfig
+
+#: evaluation seeds start here; training seeds stay far below it
+EVAL_SEED_BASE = 1_000_000
+
+
+def train_seed(seed: int, warehouse_id: int) -> int:
+    return seed * 1000 + warehouse_id
+
+
+@dataclass
+class EpisodeLog:
+    episode: int
+    reward: float        # total reward of the episode
+    mean_queue: float    # mean tasks waiting after each decision
+    steps: int           # agent steps so far (all parallel copies)
+
+
+@dataclass
+class WarehouseLearner:
+    """A warehouse's agent, its environments and its episode bookkeeping."""
+
+    config: WarehouseConfig
+    agent: PPO
+    env: WarehouseVecEnv
+    obs: np.ndarray = None
+    mask: np.ndarray = None
+    episodes: int = 0
+    log: list[EpisodeLog] = field(default_factory=list)
+    _reward_sum: np.ndarray = None
+    _queue_sum: np.ndarray = None
+
+    @classmethod
+    def create(cls, cfg: WarehouseConfig, envs: int, seed: int, ppo: PPOConfig,
+               observation: str = "paper", reward_cfg: RewardConfig | None = None):
+        env = WarehouseVecEnv([cfg] * envs, train_seed(seed, cfg.warehouse_id), observation,
+                              reward_cfg)
+        agent = PPO(env.obs_dim, env.nvec, ppo)
+        learner = cls(cfg, agent, env)
+        learner.obs, learner.mask = env.reset()
+        learner._reward_sum = np.zeros(envs)
+        learner._queue_sum = np.zeros(envs)
+        return learner
+
+    def rollout_and_update(self) -> dict:
+        """Collect one rollout (rollout_steps per copy) and update the agent."""
+        while not self.agent.ready:
+            action = self.agent.act(self.obs, self.mask)
+            self.obs, self.mask, r, term, trunc, info = self.env.step(action)
+            self.agent.record(r, term, trunc, info.get("final_obs"))
+            self._reward_sum += r
+            self._queue_sum += info["queue"]
+            for i in np.flatnonzero(term | trunc):
+                self.log.append(EpisodeLog(self.episodes, float(self._reward_sum[i]),
+                                           float(self._queue_sum[i] / self.env.episode_slots),
+                                           self.agent.steps))
+                self.episodes += 1
+                self._reward_sum[i] = self._queue_sum[i] = 0.0
+        return self.agent.update(self.obs)
+
+    # Checkpoints ------------------------------------------------------------------
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {"agent": self.agent.state_dict(), "env": pickle.dumps(self.env),
+                 "obs": self.obs, "mask": self.mask, "episodes": self.episodes,
+                 "log": [vars(e) for e in self.log], "reward_sum": self._reward_sum,
+                 "queue_sum": self._queue_sum, "config": self.config,
+                 "observation": self.env.observation}
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)  # atomic: a crash mid-save leaves the previous checkpoint
+
+    @classmethod
+    def load(cls, path: Path) -> WarehouseLearner:
+        state = load_checkpoint(path)
+        if "env" not in state:
+            raise ValueError(f"{path}: a policy checkpoint without training state")
+        learner = cls(state["config"], PPO.from_state_dict(state["agent"]),
+                      pickle.loads(state["env"]))
+        learner.obs, learner.mask = state["obs"], state["mask"]
+        learner.episodes = state["episodes"]
+        learner.log = [EpisodeLog(**e) for e in state["log"]]
+        learner._reward_sum, learner._queue_sum = state["reward_sum"], state["queue_sum"]
+        return learner
+
+
+def load_checkpoint(path: Path) -> dict:
+    """Read a checkpoint file; ValueError with the reason if it is missing or not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {str(path)!r}: no such file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # torch raises many kinds for a corrupt file
+        raise ValueError(f"checkpoint {str(path)!r}: unreadable ({type(e).__name__})") from None
+    if not isinstance(state, dict) or "agent" not in state:
+        raise ValueError(f"checkpoint {str(path)!r}: not a fed_wms checkpoint")
+    return state
+
+
+def load_agent(path: Path) -> tuple[PPO, dict]:
+    """The agent of a checkpoint, and the rest of the checkpoint (config, observation)."""
+    state = load_checkpoint(path)
+    try:
+        return PPO.from_state_dict(state["agent"]), state
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise ValueError(f"checkpoint {str(path)!r}: damaged agent state ({e})") from None

@@ -1,0 +1,155 @@
+"""./wms train: train the warehouses' PPO agents in-process.
+
+--mode dl: each warehouse trains its own agent (the paper's "DL" baseline).
+Per warehouse, in <out>/warehouse_<m>/: log.csv (one row per episode: reward, mean queue,
+steps), checkpoint.pt (agent, optimizer, normaliser, RNG and environment state: resume
+with --resume), and in <out>/: training.png (reward and queue against episodes) and
+summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from sim_warehouse.config import ConfigError, load_preset
+from wms_scheduler.observation import OBSERVATIONS
+from wms_scheduler.ppo import PPOConfig
+from wms_scheduler.reward import REWARD_KINDS, RewardConfig
+from wms_scheduler.trainer import WarehouseLearner
+from wms_tools import plots, workspace
+from wms_tools.cmd_launch import new_run_dir
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="wms train", description=workspace.COMMANDS["train"],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__)
+    p.add_argument("--mode", choices=["dl"], default="dl",
+                   help="dl: independent agents (federated fl comes with the fed_server)")
+    p.add_argument("--backend", choices=["inproc"], default="inproc",
+                   help="inproc: the batched engine in this process")
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--episodes", type=int, default=200, help="episodes per warehouse")
+    p.add_argument("--envs", type=int, default=8, help="parallel copies of each warehouse")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, help="output directory (default runs/<UTC time>)")
+    p.add_argument("--resume", action="store_true", help="continue from <out>'s checkpoints")
+    p.add_argument("--observation", choices=OBSERVATIONS, default="paper")
+    p.add_argument("--reward", choices=REWARD_KINDS, default="paper")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (1: the networks are small; the engine is numpy)")
+    p.add_argument("--checkpoint-every", type=int, default=10, help="updates between checkpoints")
+    for name, f in PPOConfig.__dataclass_fields__.items():
+        if name in ("hidden", "seed"):
+            continue
+        flag = "--" + name.replace("_", "-")
+        if f.type in ("bool", bool):
+            p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"),
+                           default=f.default, help=f"PPO: {name} (default {f.default})")
+        else:
+            kind = float if isinstance(f.default, float) else int
+            p.add_argument(flag, type=kind, default=f.default,
+                           help=f"PPO: {name} (default {f.default})")
+    return p
+
+
+def ppo_config(args) -> PPOConfig:
+    values = {n: getattr(args, n) for n in PPOConfig.__dataclass_fields__
+              if n not in ("hidden", "seed")}
+    return PPOConfig(seed=args.seed, **values)
+
+
+def main(argv: list[str]) -> int:
+    args = parser().parse_args(argv)
+    try:
+        configs = load_preset(args.preset)
+        ppo = ppo_config(args)
+        reward_cfg = RewardConfig(args.reward)
+        for key in ("episodes", "envs", "threads"):
+            if getattr(args, key) < 1:
+                raise ConfigError(f"--{key}: {getattr(args, key)}: must be >= 1")
+    except (ConfigError, ValueError) as e:
+        print(f"wms train: {e}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    out = args.out or new_run_dir()
+    out.mkdir(parents=True, exist_ok=True)
+    learners = []
+    for cfg in configs:
+        ckpt = out / cfg.name / "checkpoint.pt"
+        if args.resume and ckpt.exists():
+            learners.append(WarehouseLearner.load(ckpt))
+        else:
+            learners.append(WarehouseLearner.create(cfg, args.envs, args.seed, ppo,
+                                                    args.observation, reward_cfg))
+    written = {ln.config.name: len(ln.log) if args.resume else 0 for ln in learners}
+    if not args.resume:
+        for ln in learners:
+            _csv_header(out / ln.config.name / "log.csv")
+    start, steps0 = time.monotonic(), sum(ln.agent.steps for ln in learners)
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                  TextColumn("{task.completed:.0f}/{task.total:.0f} episodes"),
+                  TextColumn("{task.fields[status]}"), TimeElapsedColumn()) as bar:
+        task = bar.add_task("train dl", total=args.episodes * len(learners), status="")
+        updates = 0
+        while any(ln.episodes < args.episodes for ln in learners):
+            for ln in learners:
+                if ln.episodes < args.episodes:
+                    ln.rollout_and_update()
+            updates += 1
+            for ln in learners:
+                _csv_append(out / ln.config.name / "log.csv", ln.log[written[ln.config.name]:])
+                written[ln.config.name] = len(ln.log)
+            if updates % args.checkpoint_every == 0:
+                for ln in learners:
+                    ln.save(out / ln.config.name / "checkpoint.pt")
+            rate = (sum(ln.agent.steps for ln in learners) - steps0) / (time.monotonic() - start)
+            last = [ln.log[-1] for ln in learners if ln.log]
+            status = "  ".join(f"{ln.config.name[-1]}: r {e.reward:.0f} q {e.mean_queue:.2f}"
+                               for ln, e in zip(learners, last))
+            bar.update(task, completed=sum(min(ln.episodes, args.episodes) for ln in learners),
+                       status=f"{status}  {rate:,.0f} steps/s")
+    for ln in learners:
+        ln.save(out / ln.config.name / "checkpoint.pt")
+    summary = {"mode": args.mode, "preset": args.preset, "seed": args.seed, "envs": args.envs,
+               "episodes": args.episodes, "wall_s": time.monotonic() - start,
+               "ppo": vars(ppo) | {"hidden": list(ppo.hidden)},
+               "warehouses": {ln.config.name: {
+                   "episodes": ln.episodes, "steps": ln.agent.steps,
+                   "last10_mean_queue": _tail_mean([e.mean_queue for e in ln.log]),
+                   "last10_reward": _tail_mean([e.reward for e in ln.log]),
+                   "checkpoint": str(out / ln.config.name / "checkpoint.pt")}
+                   for ln in learners}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plots.training_curves({ln.config.name: ln.log for ln in learners}, out / "training.png",
+                          title=f"DL training, preset {args.preset}, seed {args.seed}")
+    print(f"wms train: {out}/summary.json, training.png, warehouse_<m>/log.csv, checkpoint.pt")
+    return 0
+
+
+def _tail_mean(x: list[float], n: int = 10) -> float | None:
+    return sum(x[-n:]) / len(x[-n:]) if x else None
+
+
+FIELDS = ("episode", "reward", "mean_queue", "steps")
+
+
+def _csv_header(path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerow(FIELDS)
+
+
+def _csv_append(path: Path, rows) -> None:
+    with open(path, "a", newline="") as f:
+        w = csv.writer(f)
+        for e in rows:
+            w.writerow([getattr(e, k) for k in FIELDS])
