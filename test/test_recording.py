@@ -1,0 +1,425 @@
+"""MCAP recording and replay: rosbag2 (Jazzy) layout, read back by third-party readers.
+
+Unit tests of wms_tools.mcap_ros2 (schema text, QoS YAML, metadata), then real processes
+on their own ROS domains: a publisher, two recorders (one stopped by SIGTERM, one by
+SIGINT) read back with mcap + mcap-ros2-support, and a replay into a raw subscriber.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from wms_tools import mcap_ros2 as bag
+from wms_tools import workspace
+
+WMS = str(workspace.ROOT / "wms")
+REPORT, QUEUE, WEIGHTS = "/warehouse_1/report", "/warehouse_1/queue", "/fed/global_weights"
+TYPES = {REPORT: "wms_msgs/msg/WarehouseReport", QUEUE: "wms_msgs/msg/QueueState",
+         WEIGHTS: "wms_msgs/msg/ModelWeights"}  # fmt: skip
+N_REPORTS, N_QUEUE = 25, 12
+# Two domains per test process, 100-199, so parallel runs (and other tests) do not meet.
+DOMAIN = 100 + (os.getpid() % 50) * 2
+
+
+# --------------------------------------------------------------------------- schema text
+
+HEADER_SCHEMA = "\n".join([
+    "# Standard metadata for higher-level stamped data types.",
+    "# This is generally used to communicate timestamped data",
+    "# in a particular coordinate frame.",
+    "",
+    "# Two-integer timestamp that is expressed as seconds and nanoseconds.",
+    "builtin_interfaces/Time stamp",
+    "",
+    "# Transform frame with which this data is associated.",
+    "string frame_id",
+    "",
+    "=" * 80,
+    "MSG: builtin_interfaces/Time",
+    "# This message communicates ROS Time defined here:",
+    "# https://design.ros2.org/articles/clock_and_time.html",
+    "",
+    "# The seconds component, valid over all int32 values.",
+    "int32 sec",
+    "",
+    "# The nanoseconds component, valid in the range [0, 1e9), to be added to the seconds"
+    " component. ",
+    "# e.g.",
+    "# The time -1.7 seconds is represented as {sec: -2, nanosec: 3e8}",
+    "# The time 1.7 seconds is represented as {sec: 1, nanosec: 7e8}",
+    "uint32 nanosec",
+    "",
+])  # fmt: skip
+
+
+def test_schema_of_std_msgs_header_as_rosbag2_writes_it():
+    prefixes = bag.ament_prefixes(workspace.runtime_env(os.environ))
+    assert bag.schema_text("std_msgs/msg/Header", prefixes) == HEADER_SCHEMA
+    assert bag.message_definition("std_msgs/Header", prefixes) == ("ros2msg", HEADER_SCHEMA)
+
+
+def _package(prefix: Path, name: str, msgs: dict[str, str], indexed: bool = True) -> None:
+    if indexed:
+        marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / name
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text("")
+    for type_, text in msgs.items():
+        path = prefix / "share" / name / "msg" / f"{type_}.msg"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+
+
+def test_schema_resolves_nested_types_once_across_prefixes(tmp_path):
+    outer = textwrap.dedent("""\
+        # Outer: Leaf in a comment is no dependency
+        uint8 KIND_A=1     # a constant
+        string NAME="a#b"  # a string constant
+        demo_msgs/Inner[] inners
+        Inner[3] three
+        Leaf[<=4] bounded
+        string<=8 label
+        other_msgs/Stamp stamp
+        """)
+    inner = "Leaf leaf\nint32 x\n"
+    leaf = "float64 value"  # no final newline: the text is taken as it is
+    stamp = "int64 ns\n"
+    _package(tmp_path / "a", "demo_msgs", {"Outer": outer, "Inner": inner, "Leaf": leaf})
+    _package(tmp_path / "b", "other_msgs", {"Stamp": stamp}, indexed=False)
+    rule = "=" * 80
+    expected = (
+        f"{outer}\n{rule}\nMSG: demo_msgs/Inner\n{inner}\n{rule}\nMSG: demo_msgs/Leaf\n{leaf}"
+        f"\n{rule}\nMSG: other_msgs/Stamp\n{stamp}"
+    )
+    prefixes = [tmp_path / "a", tmp_path / "b"]
+    assert bag.schema_text("demo_msgs/msg/Outer", prefixes) == expected
+    assert bag.msg_dependencies(outer, "demo_msgs") == [
+        "demo_msgs/Inner", "demo_msgs/Leaf", "other_msgs/Stamp"]  # fmt: skip
+    with pytest.raises(bag.DefinitionNotFound):
+        bag.schema_text("demo_msgs/msg/Missing", prefixes)
+    assert bag.message_definition("demo_msgs/msg/Missing", prefixes) == ("unknown", "")
+
+
+# --------------------------------------------------------------------------- QoS, metadata
+
+# What rosbag2 Jazzy stores for a discovered reliable, volatile publisher: DDS discovery
+# carries no history, so `unknown` and depth 0; infinite durations as INT64_MAX ns.
+JAZZY_QOS = """\
+- history: unknown
+  depth: 0
+  reliability: reliable
+  durability: volatile
+  deadline:
+    sec: 9223372036
+    nsec: 854775807
+  lifespan:
+    sec: 9223372036
+    nsec: 854775807
+  liveliness: automatic
+  liveliness_lease_duration:
+    sec: 9223372036
+    nsec: 854775807
+  avoid_ros_namespace_conventions: false"""
+
+# The same profile as metadata version <= 8 wrote it (rmw enum values).
+V8_QOS = (
+    "- history: 3\n  depth: 0\n  reliability: 1\n  durability: 2\n  deadline:\n    sec: 0\n"
+    "    nsec: 0\n  lifespan:\n    sec: 0\n    nsec: 0\n  liveliness: 1\n"
+    "  liveliness_lease_duration:\n    sec: 0\n    nsec: 0\n"
+    "  avoid_ros_namespace_conventions: false"
+)
+
+
+def test_qos_yaml_is_rosbag2_jazzy_layout_and_parses_back():
+    assert bag.qos_profiles_yaml([bag.Qos()]) == JAZZY_QOS
+    assert bag.qos_profiles_yaml([]) == "[]"
+    assert bag.parse_qos_profiles(JAZZY_QOS) == [bag.Qos()]
+    assert bag.parse_qos_profiles("") == [] and bag.parse_qos_profiles("[]") == []
+    (old,) = bag.parse_qos_profiles(V8_QOS)
+    assert (old.history, old.reliability, old.durability, old.liveliness, old.deadline_ns) == (
+        "unknown", "reliable", "volatile", "automatic", 0)  # fmt: skip
+    with pytest.raises(ValueError):
+        bag.parse_qos_profiles("just a string")
+
+
+def test_request_and_replay_qos_follow_rosbag2():
+    latched = bag.Qos(durability="transient_local")
+    best = bag.Qos(reliability="best_effort")
+    assert bag.request_qos([latched, latched])[1:4] == (100, "reliable", "transient_local")
+    assert bag.request_qos([latched, bag.Qos()])[2:4] == ("reliable", "volatile")
+    assert bag.request_qos([best, bag.Qos()])[2] == "best_effort"
+    assert bag.replay_qos([latched])[:4] == ("keep_last", 1, "reliable", "transient_local")
+    assert bag.replay_qos([bag.Qos()])[:4] == ("keep_last", 100, "reliable", "volatile")
+    assert bag.replay_qos([latched, best]) == bag.Qos(history="keep_last", depth=100)
+
+
+def test_serialized_metadata_is_bag_metadata_v9():
+    topics = [bag.TopicSummary("/a", "std_msgs/msg/String", (bag.Qos(),), "RIHS01_00", 3)]
+    text = bag.serialized_metadata(topics, starting_time_ns=10, duration_ns=5,
+                                   relative_file_paths=["r.mcap"], ros_distro="jazzy")  # fmt: skip
+    assert "\n  - topic_metadata:\n      name: /a\n" in text  # yaml-cpp's nesting
+    meta = yaml.safe_load(text)
+    assert list(meta) == ["version", "storage_identifier", "duration", "starting_time",
+                          "message_count", "topics_with_message_count", "compression_format",
+                          "compression_mode", "relative_file_paths", "files", "custom_data",
+                          "ros_distro"]  # fmt: skip
+    assert meta["version"] == 9 and meta["storage_identifier"] == "mcap"
+    assert meta["duration"] == {"nanoseconds": 5}
+    assert meta["starting_time"] == {"nanoseconds_since_epoch": 10}
+    assert meta["compression_format"] == "" and meta["custom_data"] is None
+    (topic,) = meta["topics_with_message_count"]
+    assert topic["message_count"] == 3
+    assert topic["topic_metadata"]["serialization_format"] == "cdr"
+    assert bag.parse_qos_profiles(topic["topic_metadata"]["offered_qos_profiles"]) == [bag.Qos()]
+    assert meta["files"] == [{"path": "r.mcap", "starting_time": meta["starting_time"],
+                              "duration": meta["duration"], "message_count": 3}]  # fmt: skip
+
+
+# --------------------------------------------------------------------------- processes
+
+PUBLISHER = """
+import sys, time
+import rclpy
+from rclpy.duration import Duration
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from wms_msgs.msg import ModelWeights, QueueState, RobotStatus, TensorSpec, WarehouseReport
+
+n_reports, n_queue, readers = map(int, sys.argv[1:4])
+rclpy.init()
+node = rclpy.create_node("test_publisher")
+slot = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+report = node.create_publisher(WarehouseReport, "/warehouse_1/report", slot)
+queue = node.create_publisher(QueueState, "/warehouse_1/queue", slot)
+weights = node.create_publisher(ModelWeights, "/fed/global_weights", latched)
+# Before any reader exists: only transient_local brings it to the recorders.
+weights.publish(ModelWeights(sender="fed_server", round=3, sample_count=7, architecture_id="a1",
+                             tensors=[TensorSpec(name="w", shape=[2, 2])],
+                             data=[0.5, 1.5, 2.5, 3.5], digest="d1"))
+deadline = time.monotonic() + 20
+while any(p.get_subscription_count() < readers for p in (report, queue, weights)):
+    if time.monotonic() > deadline:
+        sys.exit("publisher: recorders did not subscribe")
+    time.sleep(0.05)
+for i in range(max(n_reports, n_queue)):
+    if i < n_reports:
+        msg = WarehouseReport(slot=i, warehouse_id=1, slot_s=2.5, queue_storage=i,
+                              robots=[RobotStatus(robot_id=k, speed_mps=1.5) for k in range(3)])
+        msg.header.stamp.sec, msg.header.frame_id = i, "warehouse_1"
+        report.publish(msg)
+    if i < n_queue:
+        queue.publish(QueueState(slot=i, warehouse_id=1, queue_storage=2 * i, reward=0.25 * i))
+for p in (report, queue, weights):
+    assert p.wait_for_all_acked(Duration(seconds=10))
+print("PUBLISHED", flush=True)
+sys.stdin.read()
+"""
+
+SUBSCRIBER = """
+import json, sys, time
+import rclpy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from wms_msgs.msg import ModelWeights, QueueState, WarehouseReport
+
+expected = int(sys.argv[1])
+rclpy.init()
+node = rclpy.create_node("test_subscriber")
+got = []
+for topic, cls, durability in (("/warehouse_1/report", WarehouseReport, "VOLATILE"),
+                               ("/warehouse_1/queue", QueueState, "VOLATILE"),
+                               ("/fed/global_weights", ModelWeights, "TRANSIENT_LOCAL")):
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy[durability])
+    node.create_subscription(cls, topic, lambda data, t=topic: got.append((t, data.hex())),
+                             qos, raw=True)
+print("SUBSCRIBED", flush=True)
+deadline = time.monotonic() + 30
+while len(got) < expected and time.monotonic() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.05)
+print(json.dumps(got), flush=True)
+"""
+
+
+def _env(domain: int) -> dict[str, str]:
+    env = workspace.runtime_env(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1",
+               RCUTILS_LOGGING_BUFFERED_STREAM="0")  # fmt: skip
+    return env
+
+
+def _wait_for(path: Path, text: str, procs: list[subprocess.Popen], timeout: float = 20.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        dead = [p for p in procs if p.poll() is not None]
+        assert not dead, f"exited early ({[p.args for p in dead]}): {path.read_text()[-2000:]}"
+        time.sleep(0.05)
+    raise AssertionError(f"no {text!r} in {path} after {timeout} s: {path.read_text()[-2000:]}")
+
+
+def _start(cmd: list[str], log: Path, env: dict, **kwargs) -> subprocess.Popen:
+    out = open(log, "w")
+    return subprocess.Popen(cmd, cwd=workspace.ROOT, env=env, stdout=out,
+                            stderr=subprocess.STDOUT, **kwargs)  # fmt: skip
+
+
+def _stop(proc: subprocess.Popen, sig: int, timeout: float = 15.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise
+
+
+def _recorder(out: Path) -> list[str]:
+    return [WMS, "run", "fed_wms", "recorder", "--ros-args", "-p", f"output:={out}",
+            "-p", "expect_topics:=3", "-p", "discovery_period_s:=0.2"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    """Record the test publisher with two recorders; stop one by SIGTERM, one by SIGINT."""
+    tmp = tmp_path_factory.mktemp("recording")
+    env = _env(DOMAIN)
+    files = {"sigterm": tmp / "term" / "rec.mcap", "sigint": tmp / "int" / "rec.mcap"}
+    procs = []
+    try:
+        pub = _start([sys.executable, "-c", PUBLISHER, str(N_REPORTS), str(N_QUEUE), "2"],
+                     tmp / "pub.log", env, stdin=subprocess.PIPE)  # fmt: skip
+        procs.append(pub)
+        time.sleep(0.3)  # the latched message goes out before the recorders exist
+        recs = {k: _start(_recorder(f), tmp / f"{k}.log", env) for k, f in files.items()}
+        procs += recs.values()
+        for k in recs:
+            _wait_for(tmp / f"{k}.log", "recorder.ready: recording 3 topics", procs)
+        _wait_for(tmp / "pub.log", "PUBLISHED", procs)
+        assert _stop(recs["sigterm"], signal.SIGTERM) == 0, (tmp / "sigterm.log").read_text()
+        assert _stop(recs["sigint"], signal.SIGINT) == 0, (tmp / "sigint.log").read_text()
+        pub.stdin.close()
+        assert pub.wait(10) == 0, (tmp / "pub.log").read_text()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return files
+
+
+def _read(path: Path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        header, summary = reader.get_header(), reader.get_summary()
+        decoded = [(c.topic, m, d) for _s, c, m, d in reader.iter_decoded_messages()]
+        metadata = {r.name: r.metadata for r in reader.iter_metadata()}
+    return header, summary, decoded, metadata
+
+
+@pytest.mark.parametrize("stopped_by", ["sigterm", "sigint"])
+def test_recording_reads_back_with_third_party_readers(recordings, stopped_by):
+    header, summary, decoded, metadata = _read(recordings[stopped_by])
+    assert header.profile == "ros2"
+    assert summary is not None and summary.chunk_indexes and summary.statistics
+    channels = {c.topic: c for c in summary.channels.values()}
+    assert set(channels) == set(TYPES)
+    for topic, channel in channels.items():
+        schema = summary.schemas[channel.schema_id]
+        assert (schema.name, schema.encoding, channel.message_encoding) == (
+            TYPES[topic], "ros2msg", "cdr")  # fmt: skip
+        assert channel.metadata["topic_type_hash"].startswith("RIHS01_")
+        (offer,) = bag.parse_qos_profiles(channel.metadata["offered_qos_profiles"])
+        assert offer.reliability == "reliable"
+        assert offer.durability == ("transient_local" if topic == WEIGHTS else "volatile")
+    report_schema = summary.schemas[channels[REPORT].schema_id].data.decode()
+    assert report_schema.count("MSG: builtin_interfaces/Time") == 1
+    assert "MSG: wms_msgs/RobotStatus" in report_schema
+
+    by_topic = {t: [(m, d) for topic, m, d in decoded if topic == t] for t in TYPES}
+    assert {t: len(v) for t, v in by_topic.items()} == {REPORT: N_REPORTS, QUEUE: N_QUEUE,
+                                                        WEIGHTS: 1}  # fmt: skip
+    counts = summary.statistics.channel_message_counts
+    assert {t: counts[c.id] for t, c in channels.items()} == {REPORT: N_REPORTS,
+                                                              QUEUE: N_QUEUE, WEIGHTS: 1}
+    reports = [d for _m, d in by_topic[REPORT]]
+    assert [r.slot for r in reports] == list(range(N_REPORTS))
+    assert [r.header.stamp.sec for r in reports] == list(range(N_REPORTS))
+    assert all(r.header.frame_id == "warehouse_1" and r.slot_s == 2.5 for r in reports)
+    assert [[(s.robot_id, s.speed_mps) for s in r.robots] for r in reports] == [
+        [(0, 1.5), (1, 1.5), (2, 1.5)]] * N_REPORTS  # fmt: skip
+    queues = [d for _m, d in by_topic[QUEUE]]
+    assert [(q.slot, q.queue_storage, q.reward) for q in queues] == [
+        (i, 2 * i, 0.25 * i) for i in range(N_QUEUE)]  # fmt: skip
+    (w,) = [d for _m, d in by_topic[WEIGHTS]]
+    assert (w.sender, w.round, w.sample_count, list(w.data)) == ("fed_server", 3, 7,
+                                                                [0.5, 1.5, 2.5, 3.5])
+    assert [(t.name, list(t.shape)) for t in w.tensors] == [("w", [2, 2])]
+    for topic in TYPES:
+        msgs = [m for m, _d in by_topic[topic]]
+        assert [m.sequence for m in msgs] == list(range(1, len(msgs) + 1))
+        assert all(0 < m.publish_time <= m.log_time for m in msgs)
+
+    meta = yaml.safe_load(metadata["rosbag2"]["serialized_metadata"])
+    assert (meta["version"], meta["storage_identifier"]) == (9, "mcap")
+    assert meta["message_count"] == N_REPORTS + N_QUEUE + 1
+    assert meta["relative_file_paths"] == ["rec.mcap"]
+    assert meta["starting_time"]["nanoseconds_since_epoch"] == summary.statistics.message_start_time
+    assert meta["duration"]["nanoseconds"] == (
+        summary.statistics.message_end_time - summary.statistics.message_start_time)
+    listed = {t["topic_metadata"]["name"]: t for t in meta["topics_with_message_count"]}
+    assert {n: t["message_count"] for n, t in listed.items()} == {REPORT: N_REPORTS,
+                                                                 QUEUE: N_QUEUE, WEIGHTS: 1}
+    assert listed[WEIGHTS]["topic_metadata"]["type"] == TYPES[WEIGHTS]
+
+
+def test_both_recorders_got_the_same_bytes(recordings):
+    data = {k: [(t, m.data) for t, m, _d in _read(p)[2]] for k, p in recordings.items()}
+    key = lambda pair: pair[0]  # noqa: E731  (order within a topic is what must agree)
+    assert sorted(data["sigterm"], key=key) == sorted(data["sigint"], key=key)
+
+
+def test_replay_republishes_the_same_bytes(recordings, tmp_path):
+    env = _env(DOMAIN + 1)
+    total = N_REPORTS + N_QUEUE + 1
+    sub = _start([sys.executable, "-c", SUBSCRIBER, str(total)], tmp_path / "sub.log", env)
+    try:
+        _wait_for(tmp_path / "sub.log", "SUBSCRIBED", [sub])
+        play = subprocess.run([WMS, "replay", str(recordings["sigterm"]), "--rate", "5",
+                               "--wait-for-subscribers", "1"], cwd=workspace.ROOT, env=env,
+                              capture_output=True, text=True, timeout=30)  # fmt: skip
+        assert play.returncode == 0, play.stderr
+        assert sub.wait(30) == 0
+    finally:
+        if sub.poll() is None:
+            sub.kill()
+            sub.wait()
+    got = json.loads((tmp_path / "sub.log").read_text().splitlines()[-1])
+    recorded = [(t, m.data.hex()) for t, m, _d in _read(recordings["sigterm"])[2]]
+    for topic in TYPES:
+        assert [h for t, h in got if t == topic] == [h for t, h in recorded if t == topic], topic
+
+
+def test_replay_of_a_bad_file_is_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file")
+    for path in (bad, tmp_path / "missing.mcap"):
+        out = subprocess.run([WMS, "replay", str(path)], cwd=workspace.ROOT,
+                             env=_env(DOMAIN + 1), capture_output=True, text=True,
+                             timeout=30)  # fmt: skip
+        assert out.returncode == 2
+        assert len(out.stderr.strip().splitlines()) == 1 and str(path) in out.stderr

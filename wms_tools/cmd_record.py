@@ -1,0 +1,38 @@
+"""./wms record [-o FILE] [--topics T ...]: record the graph to MCAP until Ctrl-C or SIGTERM.
+
+Runs the recorder node (wms_tools.recorder) in this process, on the ROS_DOMAIN_ID of the
+environment; the file is what rosbag2 (Jazzy) writes with its mcap storage plugin.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from wms_tools import recorder, workspace
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="wms record",
+        description=workspace.COMMANDS["record"],
+        epilog="Stops on Ctrl-C or SIGTERM, after writing the file's summary and its "
+        "rosbag2 metadata record. Read it with ./wms replay, mcap-ros2-support or any "
+        "MCAP tool. Exit codes: 0 ok, 2 bad usage or an output that exists.",
+    )
+    parser.add_argument("-o", "--output", metavar="FILE", default="",
+                        help="MCAP file to write (default: runs/<UTC time>/recording.mcap)")
+    parser.add_argument("--topics", nargs="+", metavar="T", default=[],
+                        help="record only these topics (default: every topic of the graph "
+                        "except /rosout, /parameter_events and hidden ones)")  # fmt: skip
+    parser.add_argument("--expect-topics", type=int, default=0, metavar="N",
+                        help="log `recorder.ready` once N topics are subscribed "
+                        "(default: the number of --topics, else at the first discovery)")
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    args = _parser().parse_args(argv)
+    if args.expect_topics < 0:
+        _parser().error(f"--expect-topics must be >= 0, got {args.expect_topics}")
+    return recorder.main(["wms record"], output=args.output, topics=args.topics,
+                         expect_topics=args.expect_topics)  # fmt: skip

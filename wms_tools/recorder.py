@@ -1,0 +1,178 @@
+"""recorder node: every topic of the graph to one MCAP file, as rosbag2 (Jazzy) writes it.
+
+Parameters: `output` (file; default runs/<UTC time>/recording.mcap under the working
+directory; an existing file is never overwritten), `topics` (names; empty: every topic but
+ROS internals: /rosout, /parameter_events, hidden, action and service-event topics),
+`discovery_period_s` (0.5), `expect_topics` (0: the length of `topics`; with neither, the
+first discovery round). Once that many topics are subscribed it logs
+`recorder.ready: recording N topics: ...`, so a launcher can wait for it.
+
+A topic is subscribed once it has a publisher, raw, with rosbag2's request QoS (reliable
+unless a publisher is best effort, transient_local when all publishers are, which brings
+the latched /fed/ messages to a late recorder; keep_last 100). SIGINT and SIGTERM stop it:
+what is already queued is taken, then the file's metadata record, summary and footer are
+written. Log time is the DDS receive time, publish time the writer's source timestamp
+(Jazzy's rclpy passes both to a two-argument callback), sequence counts per topic from 1.
+The file format lives in wms_tools.mcap_ros2.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from functools import partial
+from pathlib import Path
+
+import rclpy
+from rclpy.duration import Duration
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    LivelinessPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+from rclpy.signals import SignalHandlerOptions
+
+from wms_tools import mcap_ros2 as bag
+
+INTERNAL_TOPICS = {"/rosout", "/parameter_events"}
+
+
+def default_output() -> str:
+    return f"runs/{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}/recording.mcap"
+
+
+def is_internal(name: str) -> bool:
+    """/rosout, /parameter_events and hidden topics (a name part starting with `_`: action
+    internals and service events among them)."""
+    return name in INTERNAL_TOPICS or any(part.startswith("_") for part in name.split("/"))
+
+
+def offered(profile: QoSProfile) -> bag.Qos:
+    """An endpoint's rclpy QoSProfile as rmw policy names (`KEEP_LAST` -> `keep_last`)."""
+    return bag.Qos(profile.history.name.lower(), profile.depth, profile.reliability.name.lower(),
+                   profile.durability.name.lower(), profile.deadline.nanoseconds,
+                   profile.lifespan.nanoseconds, profile.liveliness.name.lower(),
+                   profile.liveliness_lease_duration.nanoseconds,
+                   profile.avoid_ros_namespace_conventions)  # fmt: skip
+
+
+def to_profile(q: bag.Qos) -> QoSProfile:
+    """A Qos with known policy names as an rclpy profile; infinite (or unset) durations stay
+    at rclpy's default, unspecified, which is no deadline, lifespan or lease."""
+    profile = QoSProfile(history=HistoryPolicy[q.history.upper()], depth=q.depth,
+                         reliability=ReliabilityPolicy[q.reliability.upper()],
+                         durability=DurabilityPolicy[q.durability.upper()])  # fmt: skip
+    if q.liveliness in ("automatic", "manual_by_topic"):
+        profile.liveliness = LivelinessPolicy[q.liveliness.upper()]
+    for name in ("deadline", "lifespan", "liveliness_lease_duration"):
+        ns = getattr(q, f"{name}_ns")
+        if 0 < ns < bag.INFINITE_NS:
+            setattr(profile, name, Duration(nanoseconds=ns))
+    return profile
+
+
+class Recorder(Node):
+    def __init__(self, output: str = "", topics: list[str] | None = None, expect_topics: int = 0):
+        super().__init__("recorder")
+        self.declare_parameter("output", output or default_output())
+        self.declare_parameter("topics", topics or Parameter.Type.STRING_ARRAY)
+        self.declare_parameter("discovery_period_s", 0.5)
+        self.declare_parameter("expect_topics", expect_topics)
+        try:
+            names = self.get_parameter("topics").value
+        except ParameterUninitializedException:  # an empty list has no type: it stays unset
+            names = []
+        self.only = {n if n.startswith("/") else "/" + n for n in names}
+        self.expect = self.get_parameter("expect_topics").value or len(self.only)
+        path = Path(self.get_parameter("output").value)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.bag = bag.BagWriter(path)  # FileExistsError when it is there already
+        self.skipped: set[str] = set()
+        self.ready = False
+        self.create_timer(self.get_parameter("discovery_period_s").value, self.discover)
+        self.get_logger().info(f"recording to {path}")
+
+    def discover(self) -> None:
+        for name, types in self.get_topic_names_and_types():
+            if name in self.bag.topics or name in self.skipped:
+                continue
+            if (name not in self.only) if self.only else is_internal(name):
+                continue
+            infos = self.get_publishers_info_by_topic(name)
+            if infos:  # the QoS to ask for depends on the publishers: wait for one
+                self.subscribe(name, types, infos)
+        if not self.ready and len(self.bag.topics) >= self.expect:
+            self.ready = True
+            n, names = len(self.bag.topics), "".join(f" {t}" for t in sorted(self.bag.topics))
+            self.get_logger().info(f"recorder.ready: recording {n} topics:{names}")
+
+    def subscribe(self, name: str, types: list[str], infos) -> None:
+        try:
+            if len(types) != 1:
+                raise LookupError(f"has {len(types)} types ({', '.join(types)})")
+            msg_class = bag.message_class(types[0])
+        except LookupError as err:
+            self.skipped.add(name)
+            self.get_logger().warning(f"not recording {name}: {err}")
+            return
+        offers = [offered(i.qos_profile) for i in infos]
+        hashes = [str(i.topic_type_hash) for i in infos if i.topic_type_hash.version > 0]
+        self.bag.add_topic(name, types[0], offers, hashes[0] if hashes else "")
+        request = bag.request_qos(offers)
+        self.create_subscription(msg_class, name, partial(self.on_message, name),
+                                 to_profile(request), raw=True)  # fmt: skip
+        self.get_logger().info(f"subscribed to {name} ({types[0]}, {request.reliability}, "
+                               f"{request.durability})")  # fmt: skip
+
+    def on_message(self, topic: str, data: bytes, info: dict) -> None:
+        # log time = reception (DDS receive timestamp, falling back to now); publish time =
+        # the writer's source timestamp, which Jazzy's rclpy hands to two-argument callbacks.
+        log_time = info.get("received_timestamp") or time.time_ns()
+        self.bag.write(topic, data, log_time, info.get("source_timestamp") or log_time)
+
+    def drain(self, max_s: float = 1.0) -> None:
+        """Take what is already queued: spin until two rounds in a row bring nothing new."""
+        end, quiet, count = time.monotonic() + max_s, 0, -1
+        while quiet < 2 and time.monotonic() < end:
+            quiet = quiet + 1 if self.bag.message_count == count else 0
+            count = self.bag.message_count
+            rclpy.spin_once(self, timeout_sec=0.05)
+
+
+def main(args=None, **defaults) -> int:
+    """Entry point; `defaults` (output, topics, expect_topics) are what `./wms record` passes."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    try:
+        node = Recorder(**defaults)
+        while not stop.is_set() and rclpy.ok():
+            rclpy.spin_once(node, timeout_sec=0.1)
+        node.drain()
+    except FileExistsError as err:
+        print(f"recorder: output exists, not overwriting: {err.filename}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.bag.close()
+            node.get_logger().info(f"wrote {node.bag.message_count} messages on "
+                                   f"{len(node.bag.topics)} topics to {node.bag.path}")  # fmt: skip
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

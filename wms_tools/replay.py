@@ -1,0 +1,156 @@
+"""replay node: republish an MCAP recording, as `ros2 bag play` does.
+
+Parameters (the `./wms replay` options): `file` (required), `rate` (1.0), `loop` (false),
+`topics` (names; empty: all), `start_offset` (s into the recording, 0.0), `delay` (s to
+wait before playing, each loop, 0.0), and one `ros2 bag play` does not have,
+`wait_for_subscribers` (0): before playing, wait until every replayed topic has that many
+matched subscribers (at most WAIT_LIMIT_S, then it plays anyway, with a warning). Discovery
+of a new process can take seconds (about 3 s here, Fast DDS's announcement period), and a
+volatile message published before a subscriber matched is lost to it.
+
+One publisher per recorded topic, of the type named by its schema, with the recorded QoS
+(wms_tools.mcap_ros2.replay_qos); each message's recorded CDR bytes are published as they
+are, at its log time relative to the start, divided by `rate`. SIGINT and SIGTERM stop it.
+A file that is not a readable ros2 recording is a one-line error and exit 2.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import rclpy
+from rclpy.duration import Duration
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
+
+from wms_tools import mcap_ros2 as bag
+from wms_tools.recorder import to_profile
+
+WAIT_LIMIT_S = 30.0
+
+
+@dataclass
+class ReplayOptions:
+    file: str = ""
+    rate: float = 1.0
+    loop: bool = False
+    topics: list[str] = field(default_factory=list)
+    start_offset: float = 0.0
+    delay: float = 0.0
+    wait_for_subscribers: int = 0
+
+    def check(self) -> str | None:
+        """Why these options cannot run (one line), or None."""
+        if not self.file:
+            return "no recording given (parameter `file`)"
+        if not self.rate > 0:
+            return f"rate must be > 0, got {self.rate}"
+        if self.wait_for_subscribers < 0:
+            return f"wait for subscribers must be >= 0, got {self.wait_for_subscribers}"
+        if self.start_offset < 0 or self.delay < 0:
+            return f"start offset and delay must be >= 0, got {self.start_offset}, {self.delay}"
+        return None
+
+
+class Replayer(Node):
+    def __init__(self, defaults: ReplayOptions):
+        super().__init__("replay")
+        values = {}
+        for name, default in vars(defaults).items():
+            self.declare_parameter(name, default if default != [] else Parameter.Type.STRING_ARRAY)
+            try:
+                values[name] = self.get_parameter(name).value
+            except ParameterUninitializedException:
+                values[name] = []
+        self.opts = ReplayOptions(**values)
+
+    def open(self, recording: bag.Recording) -> None:
+        """Publishers for the recorded topics that are selected. Raises LookupError."""
+        wanted = set(self.opts.topics)
+        self.recording = recording
+        self.pubs = {}
+        for t in recording.topics:
+            if wanted and t.name not in wanted:
+                continue
+            qos = bag.replay_qos(t.offered_qos_profiles)
+            self.pubs[t.name] = self.create_publisher(bag.message_class(t.type), t.name,
+                                                      to_profile(qos))  # fmt: skip
+        missing = wanted - set(self.pubs)
+        if missing:
+            raise LookupError(f"not in the recording: {', '.join(sorted(missing))}")
+
+    def wait_for_subscribers(self, stop: threading.Event) -> None:
+        need, end = self.opts.wait_for_subscribers, time.monotonic() + WAIT_LIMIT_S
+        while any(p.get_subscription_count() < need for p in self.pubs.values()):
+            if time.monotonic() > end:
+                self.get_logger().warning(f"fewer than {need} subscribers after "
+                                          f"{WAIT_LIMIT_S:.0f} s: playing anyway")  # fmt: skip
+                return
+            if stop.wait(0.02):
+                return
+
+    def play(self, stop: threading.Event) -> int:
+        """Publish once (or until stopped with `loop`); return the messages published."""
+        self.wait_for_subscribers(stop)
+        start_ns = self.recording.start_ns + int(self.opts.start_offset * 1e9)
+        published, before = 0, -1
+        while not stop.is_set() and published > before:  # a loop that plays nothing ends
+            before = published
+            if stop.wait(self.opts.delay):
+                break
+            t0 = time.monotonic()
+            for topic, data, log_ns, _pub_ns in bag.iter_raw_messages(
+                self.recording.path, list(self.pubs), start_ns
+            ):
+                due = t0 + (log_ns - start_ns) / 1e9 / self.opts.rate
+                if stop.wait(max(0.0, due - time.monotonic())):
+                    break
+                self.pubs[topic].publish(data)  # serialized bytes go out as they are
+                published += 1
+            if not self.opts.loop:
+                break
+        for pub in self.pubs.values():  # let reliable readers take the tail before exit
+            pub.wait_for_all_acked(Duration(seconds=1.0))
+        return published
+
+
+def run(defaults: ReplayOptions, args=None) -> int:
+    """Replay in this process: 0 ok, 2 bad options or recording (one line on stderr)."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    try:
+        node = Replayer(defaults)
+        problem = node.opts.check()
+        if problem:
+            raise bag.RecordingError(problem)
+        node.open(bag.open_recording(node.opts.file))
+        n = node.play(stop)
+        node.get_logger().info(f"published {n} messages on {len(node.pubs)} topics")
+    except (bag.RecordingError, LookupError) as err:
+        print(f"replay: {err}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def main(args=None) -> int:
+    return run(ReplayOptions(), args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
