@@ -9,6 +9,7 @@ the in-process tools read the file with :func:`load_preset`. Both end in
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 from dataclasses import dataclass, field
@@ -155,8 +156,12 @@ class WarehouseConfig:
             )
         fleet = d.fleet
         if "fleet.types" in params or "fleet.counts" in params:
-            ftypes = list(params.get("fleet.types", ROBOT_TYPES))
-            counts = list(params.get("fleet.counts", []))
+            ftypes = params.get("fleet.types", list(ROBOT_TYPES))
+            counts = params.get("fleet.counts", [])
+            for key, value in (("fleet.types", ftypes), ("fleet.counts", counts)):
+                if not isinstance(value, (list, tuple)):
+                    raise ConfigError(f"{key}: {value!r}: expected a list")
+            ftypes, counts = list(ftypes), list(counts)
             if len(counts) != len(ftypes):
                 raise ConfigError(f"fleet.counts: {counts}: needs one count per entry of "
                                   f"fleet.types {ftypes}")
@@ -180,9 +185,10 @@ class WarehouseConfig:
         for t in self.robot_types.values():
             p[f"robot_types.{t.name}.speed_factor"] = t.speed_factor
             p[f"robot_types.{t.name}.pick_place_s"] = t.pick_place_s
-        kinds = [t for t in ROBOT_TYPES if t in self.fleet]
-        p["fleet.types"] = kinds
-        p["fleet.counts"] = [self.fleet.count(t) for t in kinds]
+        # runs of one type, so the fleet order (the queues' serving order) survives
+        runs = [(t, len(list(g))) for t, g in itertools.groupby(self.fleet)]
+        p["fleet.types"] = [t for t, _ in runs]
+        p["fleet.counts"] = [c for _, c in runs]
         p.update({k: getattr(self, k) for k in _SCALARS})
         return p
 

@@ -68,13 +68,12 @@ class SimWarehouse(Node):
             self.log.warning(r.code, f"assignment refused: {r.text}")
 
     def ready(self) -> bool:
-        ns = self.get_namespace().rstrip("/")
+        """Our report publisher matched the WMS (and the recorder), and a WMS publishes
+        assignments. Matching, not just discovery: a reliable volatile publisher drops what
+        it sends before a reader has matched. The WMS waits likewise for its readers."""
         readers = 2 if self.opts["wait_for_recorder"] else 1
-        need = {f"{ns}/report": readers, f"{ns}/assignments": readers}
-        if self.opts["wait_for_recorder"]:
-            need[f"{ns}/queue"] = 1
-        return (self.count_publishers(f"{ns}/assignments") >= 1
-                and all(self.count_subscribers(t) >= n for t, n in need.items()))
+        return (self.pub.get_subscription_count() >= readers
+                and self.count_publishers(self.get_namespace().rstrip("/") + "/assignments") >= 1)
 
 
 def run(node: SimWarehouse) -> None:

@@ -31,7 +31,8 @@ def test_ros_graph_gives_the_in_process_trajectory(tmp_path, policy):
                                  lambda m: reports.setdefault(m.slot, m), qos.SLOT_TOPICS)
         node.create_subscription(AssignmentArray, "/warehouse_1/assignments", lambda m: None,
                                  qos.SLOT_TOPICS)
-        wms = start(node_command("wms_scheduler", policy=policy), env, tmp_path / "wms.log")
+        wms = start(node_command("wms_scheduler", policy=policy, wait_for_recorder=True), env,
+                    tmp_path / "wms.log")
         sim = start(node_command("sim_warehouse", max_slots=SLOTS, wait_for_recorder=True),
                     env, tmp_path / "sim.log")
         try:

@@ -154,7 +154,7 @@ def test_qos_yaml_is_rosbag2_jazzy_layout_and_parses_back():
 def test_request_and_replay_qos_follow_rosbag2():
     latched = bag.Qos(durability="transient_local")
     best = bag.Qos(reliability="best_effort")
-    assert bag.request_qos([latched, latched])[1:4] == (100, "reliable", "transient_local")
+    assert bag.request_qos([latched, latched])[1:4] == (1000, "reliable", "transient_local")
     assert bag.request_qos([latched, bag.Qos()])[2:4] == ("reliable", "volatile")
     assert bag.request_qos([best, bag.Qos()])[2] == "best_effort"
     assert bag.replay_qos([latched])[:4] == ("keep_last", 1, "reliable", "transient_local")

@@ -8,6 +8,7 @@ parameter, publishes `assignments` (AssignmentArray) for the same slot and `queu
 from __future__ import annotations
 
 import sys
+import time
 
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
@@ -23,7 +24,8 @@ from wms_tools import qos, ros_convert, ros_params
 from wms_tools.logging_once import OnceLogger
 
 NODE_DEFAULTS = {"policy": "fcfs_fastest", "policy_seed": -1, "observation": "paper",
-                 "reward.kind": "paper", "reward.k1": 1.0, "reward.k2": 1.0}
+                 "reward.kind": "paper", "reward.k1": 1.0, "reward.k2": 1.0,
+                 "wait_for_recorder": False, "startup_timeout_s": 60.0}
 
 
 class WmsScheduler(Node):
@@ -42,6 +44,8 @@ class WmsScheduler(Node):
         except ValueError as e:
             raise ConfigError(str(e)) from None
         self.scheduler = Scheduler(self.cfg, policy, reward_cfg)
+        self.opts = p
+        self.matched = False
         self.log = OnceLogger(self.get_logger())
         self.add_on_set_parameters_callback(self.on_set_parameters)
         self.assign_pub = self.create_publisher(AssignmentArray, "assignments", qos.SLOT_TOPICS)
@@ -70,6 +74,8 @@ class WmsScheduler(Node):
                              f"{len(msg.robots)} robots (this WMS: {self.cfg.name}, "
                              f"{self.cfg.n_robots} robots)")
             return
+        if not self.matched:
+            self.wait_for_readers()
         decision, notes = self.scheduler.decide(ros_convert.msg_to_report(msg))
         for code, text in notes:
             self.log.warning(code, text)
@@ -78,6 +84,20 @@ class WmsScheduler(Node):
             decision.slot, self.cfg.warehouse_id, stamp, decision.assignments))
         self.queue_pub.publish(ros_convert.queue_stats_to_msg(
             decision.stats, self.cfg.warehouse_id, stamp))
+
+
+    def wait_for_readers(self) -> None:
+        """Before the first decision: wait until the sim (and the recorder) matched our
+        publishers, so no slot's decision or queue state is published into the void."""
+        rec = self.opts["wait_for_recorder"]
+        need = ((self.assign_pub, 2 if rec else 1), (self.queue_pub, 1 if rec else 0))
+        end = time.monotonic() + self.opts["startup_timeout_s"]
+        while any(p.get_subscription_count() < n for p, n in need):
+            if time.monotonic() > end:
+                self.get_logger().warning("readers of assignments/queue missing at start-up")
+                break
+            time.sleep(0.01)  # matching happens in DDS threads; nothing to spin for
+        self.matched = True
 
 
 def main(args=None) -> int:

@@ -3,7 +3,7 @@
 paper: the state of section III-A, (Q_I, Q_O, I(t), O(t), Lambda_I(t+1), Lambda_O(t+1),
        busy flag of each robot): 6 + K values.
 rich:  the paper state, then per robot (busy, speed / fastest speed, remaining service / 100 s,
-       row / P, col / Q), then the age of each queue's head task in minutes: 8 + 5 K values.
+       row / P, col / Q), then the age of each queue's head task in minutes: 8 + 6 K values.
 Values are raw counts and seconds; normalisation belongs to the agent (it is saved with it).
 """
 
@@ -22,7 +22,7 @@ def observation_size(name: str, n_robots: int) -> int:
     if name == "paper":
         return 6 + n_robots
     if name == "rich":
-        return 8 + 5 * n_robots
+        return 8 + 6 * n_robots
     raise ValueError(f"observation: {name!r}: expected one of {', '.join(OBSERVATIONS)}")
 
 

@@ -32,12 +32,24 @@ Policy = Callable[[SlotView, np.ndarray], np.ndarray]
 
 def random_policy(rng: np.random.Generator, never_idle: bool = False) -> Policy:
     def act(view: SlotView, mask: np.ndarray) -> np.ndarray:
-        allowed = mask.copy()
-        if never_idle:
-            allowed[..., IDLE] &= ~(mask[..., STORAGE] | mask[..., RETRIEVAL])
-        # sample uniformly among allowed actions: argmax of masked uniform noise
-        noise = rng.random(mask.shape)
-        return np.where(allowed, noise, -1.0).argmax(-1).astype(np.int8)
+        if not never_idle:
+            # uniform among allowed actions: argmax of masked uniform noise
+            noise = rng.random(mask.shape)
+            return np.where(mask, noise, -1.0).argmax(-1).astype(np.int8)
+        # robot by robot in fleet order (the order the queues serve requests in), a uniform
+        # pick among the kinds that still have a task nobody took, so none is refused
+        n, k = view.n, view.n_robots
+        rows = np.arange(n)
+        left = view.queue_len.astype(np.int64)                     # (N, 2) untaken, per kind
+        noise = rng.random((n, k, 2))
+        kinds = np.full((n, k), IDLE, np.int8)
+        for robot in range(k):
+            can = (left > 0) & mask[:, robot, [STORAGE, RETRIEVAL]]
+            pick = np.where(can, noise[:, robot], -1.0).argmax(-1)
+            acts = can.any(-1)
+            kinds[:, robot] = np.where(acts, np.where(pick == 0, STORAGE, RETRIEVAL), IDLE)
+            left[rows, pick] -= acts
+        return kinds
 
     return act
 

@@ -129,6 +129,10 @@ def main(argv: list[str]) -> int:
         return code
     rows = summarise(args.preset, args.policy, args.slots, recording)
     print_table(rows, args.slots, configs[0].slot_s, console)
+    for r in rows:
+        if r["slots_recorded"] != args.slots:
+            print(f"wms demo: {r['warehouse']}: the recording holds {r['slots_recorded']} of "
+                  f"{args.slots} slots", file=sys.stderr)
     (out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
     console.print(f"recording: {recording}\nsummary:   {out / 'summary.json'}\n"
                   f"node logs: {out / 'logs'}/")

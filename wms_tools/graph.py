@@ -72,7 +72,7 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
                "wait_for_recorder": record is not None}
         nodes.append(NodeSpec("sim_warehouse", "sim_warehouse", ns, str(path), sim,
                               until_done=True))
-        wms = {"policy": policy} if policy else {}
+        wms = {"wait_for_recorder": record is not None} | ({"policy": policy} if policy else {})
         nodes.append(NodeSpec("wms_scheduler", "wms_scheduler", ns, str(path), wms))
     if record is not None:
         nodes.insert(0, NodeSpec("recorder", "recorder", "/", None, {"output": str(record)}))

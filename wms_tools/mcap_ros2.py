@@ -326,7 +326,7 @@ def parse_qos_profiles(data: str | Sequence | None) -> list[Qos]:
     return out
 
 
-def request_qos(offers: Sequence[Qos], depth: int = 100) -> Qos:
+def request_qos(offers: Sequence[Qos], depth: int = 1000) -> Qos:
     """What a recorder subscribes with (rosbag2 Rosbag2QoS::adapt_request_to_offers):
     reliable unless some publisher is best effort, transient_local only when every publisher
     is (then it gets their latched messages), keep_last `depth`."""

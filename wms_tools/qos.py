@@ -2,8 +2,10 @@
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-#: report, assignments, queue: reliable, deep enough that a slow reader loses nothing.
-SLOT_TOPICS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+#: report, assignments, queue: reliable, and deep: a reliable writer drops a sample for a
+#: reader that has not acknowledged it once `depth` newer ones are sent, so the depth is how
+#: far a busy recorder may fall behind (about 3 s of lockstep) before it loses messages.
+SLOT_TOPICS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
 
