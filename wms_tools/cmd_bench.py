@@ -1,0 +1,386 @@
+"""./wms bench: speed and memory, side by side with peers, JSON out (DESIGN section 5).
+
+Sections (``--only`` picks some; all by default):
+
+engine  The in-process runner (``wms_scheduler.runner.run_policy``: engine step, view,
+        action mask, fcfs_fastest, reward, statistics) on config/paper.yaml warehouse 1,
+        from empty warehouses, at N = 1 and N = 1024 warehouses in one batch: slots/s
+        (batch steps per second) and env-slots/s (N x slots/s). Memory: the tracemalloc
+        peak (bytes allocated by Python and numpy, which reports its buffers to
+        tracemalloc) of a separate, untimed run, since tracing slows the run down;
+        beside it the change of the process's peak RSS (getrusage ru_maxrss), which only
+        moves when the run goes above the process's earlier high-water mark.
+ros     Lockstep over ROS: one sim_warehouse and one wms_scheduler (paper warehouse 1, no
+        recorder) started as processes by the launcher's Supervisor on the bench's own
+        ROS_DOMAIN_ID, for a fixed number of slots. slots/s is measured between the
+        timestamps of the sim's log lines "starting at slot 0" (logged once the WMS is
+        subscribed) and "done after N slots", so process start-up, discovery and
+        shutdown are not in it; the total wall time of the graph is given beside it.
+peers   One warehouse (config/paper_heavy.yaml warehouse 1, rho ~ 0.875) as an M/G/K
+        queue simulated by our engine, SimPy and Ciw, for the same number of tasks; see
+        wms_tools/bench_peers.py for how each models it and how the queue is measured.
+        Two comparisons: service from position-dependent routes ("route", the engine's
+        model) and exponential service ("exponential", with the exact CTMC value).
+
+Timings depend on the machine and its load: the JSON carries the machine's facts and
+every measurement's parameters, and nothing here asserts a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import re
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+from datetime import UTC, datetime
+from pathlib import Path
+
+from wms_tools import workspace
+
+SECTIONS = ("engine", "ros", "peers")
+REQUIREMENTS = workspace.ROOT / "requirements-bench.txt"
+
+# sizes: (full, quick)
+SIZES = {
+    "engine_slots": {1: (20000, 1000), 1024: (1000, 100)},
+    "engine_memory_slots": (200, 50),
+    "ros_slots": (5000, 500),
+    "peer_tasks": (200_000, 20_000),
+    "peer_replications": (128, 128),
+    "n1_slots": (3000, 300),
+}
+
+
+# Requirements ------------------------------------------------------------------------
+def _pins(path: Path = REQUIREMENTS) -> dict[str, str]:
+    pins = {}
+    for line in path.read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if "==" in line:
+            name, version = (s.strip() for s in line.split("==", 1))
+            pins[name] = version
+    return pins
+
+
+def _unmet(pins: dict[str, str]) -> list[str]:
+    out = []
+    for name, version in pins.items():
+        try:
+            have = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            have = None
+        if have != version:
+            out.append(f"{name}=={version}" + (f" (have {have})" if have else ""))
+    return out
+
+
+def ensure_requirements() -> None:
+    """pip install -r requirements-bench.txt into the running venv when a pin is unmet."""
+    unmet = _unmet(_pins())
+    if not unmet:
+        return
+    print(f"wms bench: installing {', '.join(unmet)} (requirements-bench.txt)", file=sys.stderr)
+    cmd = [sys.executable, "-m", "pip", "install", "--no-input", "--progress-bar=off",
+           "-r", str(REQUIREMENTS)]
+    # pip's output goes to stderr: stdout is the JSON
+    rc = subprocess.run(cmd, stdout=sys.stderr, stderr=sys.stderr, cwd=workspace.ROOT).returncode
+    if rc != 0:
+        raise RuntimeError(f"pip install -r requirements-bench.txt failed (exit {rc})")
+    importlib.invalidate_caches()
+    still = _unmet(_pins())
+    if still:
+        raise RuntimeError(f"after pip install, still unmet: {', '.join(still)}")
+
+
+# Machine -----------------------------------------------------------------------------
+def machine() -> dict:
+    import numpy as np
+
+    cpu_model = None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu_model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    versions = {}
+    for name in ("numpy", "scipy", "simpy", "ciw", "ros-jazzy-rclpy"):
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=workspace.ROOT, text=True,
+                                capture_output=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {
+        "time_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "hostname": platform.node(),
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "cpu_model": cpu_model,
+        "memory_total_bytes": _mem_total(),
+        "load_average_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "python": platform.python_version(),
+        "python_implementation": platform.python_implementation(),
+        "numpy": np.__version__,
+        "packages": versions,
+        "git_commit": commit,
+    }
+
+
+def _mem_total() -> int | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+# Engine ------------------------------------------------------------------------------
+def _maxrss_bytes() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+
+
+def bench_engine(quick: bool, seed: int) -> dict:
+    from sim_warehouse.config import load_preset
+    from wms_scheduler.policies import fcfs_fastest
+    from wms_scheduler.runner import run_policy
+
+    cfg = load_preset("paper")[0]
+    pick = 1 if quick else 0
+    out = {"params": {"preset": "paper", "warehouse": cfg.name, "policy": "fcfs_fastest",
+                      "slot_s": cfg.slot_s, "seed": seed,
+                      "what": "wms_scheduler.runner.run_policy from empty warehouses: engine "
+                              "step + view + action mask + policy + reward + statistics"},
+           "runs": []}
+    for n, sizes in SIZES["engine_slots"].items():
+        slots = sizes[pick]
+        configs = [cfg] * n
+        run_policy(configs, fcfs_fastest, 5, seed=seed)  # imports, caches
+        rss0 = _maxrss_bytes()
+        start = time.perf_counter()
+        summary, _ = run_policy(configs, fcfs_fastest, slots, seed=seed)
+        wall = time.perf_counter() - start
+        rss1 = _maxrss_bytes()
+        mem_slots = min(slots, SIZES["engine_memory_slots"][pick])
+        tracemalloc.start()
+        run_policy(configs, fcfs_fastest, mem_slots, seed=seed)
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        out["runs"].append({
+            "n": n, "slots": slots, "wall_s": wall,
+            "slots_per_s": slots / wall,
+            "env_slots_per_s": n * slots / wall,
+            "us_per_slot": wall / slots * 1e6,
+            "mean_queue": float(summary.mean_queue.mean()),
+            "peak_traced_bytes": peak,
+            "peak_traced_method": f"tracemalloc peak of a separate untimed run of {mem_slots} "
+                                  "slots (Python objects and numpy buffers)",
+            "maxrss_delta_bytes": rss1 - rss0,
+            "maxrss_method": "getrusage(RUSAGE_SELF).ru_maxrss after minus before the timed "
+                             "run (0 when the run stays below the process's earlier peak)",
+        })
+    return out
+
+
+# ROS ---------------------------------------------------------------------------------
+_LOG_LINE = re.compile(r"^\[(?P<level>\w+)\] \[(?P<t>\d+(?:\.\d+)?)\] \[[^\]]*\]: (?P<msg>.*)$")
+
+
+def parse_sim_log(text: str) -> dict:
+    """Timestamps of 'starting at slot 0' and 'done after N slots' in a sim_warehouse log."""
+    start = done = None
+    info = {}
+    for line in text.splitlines():
+        m = _LOG_LINE.match(line.strip())
+        if not m:
+            continue
+        msg = m.group("msg")
+        if "starting at slot 0" in msg:
+            start = float(m.group("t"))
+        d = re.search(r"done after (\d+) slots; (\d+) assignments refused, (\d+) slots missed",
+                      msg)
+        if d:
+            done = float(m.group("t"))
+            info = {"slots_done": int(d.group(1)), "refused": int(d.group(2)),
+                    "missed": int(d.group(3))}
+    if start is None or done is None:
+        raise RuntimeError("sim_warehouse log has no 'starting at slot 0' / 'done after' line")
+    return {"start_t": start, "done_t": done, **info}
+
+
+def default_domain_id() -> int:
+    """30..89 by process id: tests use 100..229 (test/graph_util.py)."""
+    return 30 + os.getpid() % 60
+
+
+def bench_ros(quick: bool, domain_id: int, slots: int | None = None) -> dict:
+    from wms_tools import graph
+
+    slots = slots or SIZES["ros_slots"][1 if quick else 0]
+    nodes = [n for n in graph.graph_from_preset("paper", slots=slots, record=None)
+             if n.namespace == "/warehouse_1"]
+    env = workspace.runtime_env()
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    logs = Path(tempfile.mkdtemp(prefix="wms-bench-ros-"))
+    try:
+        sup = graph.Supervisor(nodes, logs, env=env, grace_s=0.2)
+        start = time.perf_counter()
+        rc = sup.run()
+        total = time.perf_counter() - start
+        sim_log = (logs / f"{graph.label(nodes[0])}.log").read_text(errors="replace")
+        if rc != 0:
+            tails = {p.name: p.read_text(errors="replace")[-2000:] for p in logs.glob("*.log")}
+            raise RuntimeError(f"ROS graph ended with exit {rc}; logs: {json.dumps(tails)}")
+        t = parse_sim_log(sim_log)
+    finally:
+        shutil.rmtree(logs, ignore_errors=True)
+    run_s = t["done_t"] - t["start_t"]
+    return {
+        "params": {"preset": "paper", "warehouse": "warehouse_1", "slots": slots,
+                   "nodes": [n.executable for n in nodes], "recorder": False,
+                   "lockstep": True, "ros_domain_id": domain_id,
+                   "rmw": env.get("RMW_IMPLEMENTATION"),
+                   "timing": "between the ROS log timestamps of the sim's 'starting at slot 0' "
+                             "and 'done after N slots' lines (start-up and shutdown excluded)"},
+        "slots": t["slots_done"],
+        "run_s": run_s,
+        "slots_per_s": t["slots_done"] / run_s,
+        "us_per_slot": run_s / t["slots_done"] * 1e6,
+        "refused": t["refused"],
+        "missed": t["missed"],
+        "total_wall_s": total,
+        "startup_and_shutdown_s": total - run_s,
+    }
+
+
+# Peers -------------------------------------------------------------------------------
+def bench_peers(quick: bool, seed: int, tasks: int | None, replications: int | None) -> dict:
+    from sim_warehouse.config import load_preset
+    from wms_tools import bench_peers as bp
+
+    pick = 1 if quick else 0
+    tasks = tasks or SIZES["peer_tasks"][pick]
+    reps = replications or SIZES["peer_replications"][pick]
+    cfg = load_preset("paper_heavy")[0]
+    out = {"notes": {
+        "model": "paper_heavy warehouse 1: M/G/K, non-idling FCFS, oldest task to the fastest "
+                 "free robot; Ciw and SimPy model positions and routes exactly (see "
+                 "wms_tools/bench_peers.py)",
+        "engine_slot": f"the engine runs with slot_s = {bp.PEER_SLOT_S} s, not 5 s: slotting "
+                       "adds up to a slot of waiting per task and of busy time per service",
+        "lq": "time-average number of tasks waiting (arrived, not yet in service) over "
+              "[warmup, horizon] of each replication, from each task's (arrival, service "
+              "start) interval; CI: Student t over independent replications; little_lq = "
+              "arrival rate x mean wait of tasks arriving in the window; post_decision_queue "
+              "(engine only) = the runner's mean_queue, the queue right after each decision",
+        "engine_batch": "the engine runs all replications as one batch of N warehouses; "
+                        "serial_estimate_s is its time at N = 1, one replication after "
+                        "another (measured N = 1 slots/s), as SimPy and Ciw run",
+        "agree": "pairwise: the 95% CIs overlap (|a - b| <= half_a + half_b)",
+        "time_ratio_vs_engine": "peer wall time / engine wall time (batched)",
+    }}
+    for model in bp.MODELS:
+        setup = bp.setup_for_tasks(cfg, model, tasks, reps, seed=seed)
+        print(f"wms bench: peers, {model} model, {tasks} tasks in {reps} replications",
+              file=sys.stderr, flush=True)
+        out[model] = bp.compare(setup, n1_slots=SIZES["n1_slots"][pick])
+    return out
+
+
+# Command -----------------------------------------------------------------------------
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="wms bench", description=workspace.COMMANDS["bench"],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Sections: engine (runner slots/s at N = 1 and 1024, memory), ros (lockstep\n"
+               "slots/s of one sim + one WMS), peers (the same M/G/K warehouse in our engine,\n"
+               "SimPy and Ciw: wall times, mean queues with 95% CIs, agreement). JSON on\n"
+               "stdout; progress on stderr. Installs requirements-bench.txt on first use.")
+    p.add_argument("--quick", action="store_true", help="small sizes (about 30 s)")
+    p.add_argument("--only", action="append", choices=SECTIONS,
+                   help="run only this section (repeatable)")
+    p.add_argument("--out", type=Path, help="also write the JSON to this file")
+    p.add_argument("--seed", type=int, default=0, help="seed of every run (default 0)")
+    p.add_argument("--tasks", type=int, help="peers: tasks per simulator and model "
+                   "(default 200000, quick 20000)")
+    p.add_argument("--replications", type=int, help="peers: independent replications "
+                   "(default 128)")
+    p.add_argument("--ros-slots", type=int, help="ros: lockstep slots (default 5000, quick 500)")
+    p.add_argument("--domain-id", type=int, help="ros: ROS_DOMAIN_ID of the bench's graph "
+                   "(default 30 + pid %% 60)")
+    return p
+
+
+def _check(args) -> str | None:
+    for name in ("tasks", "replications", "ros_slots"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            return f"--{name.replace('_', '-')}: {v}: must be >= 1"
+    if args.replications is not None and args.replications < 2:
+        return f"--replications: {args.replications}: needs >= 2 for a CI"
+    if args.domain_id is not None and not 0 <= args.domain_id <= 232:
+        return f"--domain-id: {args.domain_id}: must be in 0..232"
+    return None
+
+
+def _finite(obj):
+    """JSON has no inf or NaN: None in their place."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def main(argv: list[str]) -> int:
+    args = parser().parse_args(argv)
+    bad = _check(args)
+    if bad:
+        print(f"wms bench: {bad}", file=sys.stderr)
+        return 2
+    sections = list(dict.fromkeys(args.only or SECTIONS))
+    try:
+        if "peers" in sections:
+            ensure_requirements()
+        result = {"bench": "fed_wms", "schema": 1, "quick": args.quick, "sections": sections,
+                  "argv": argv, "machine": machine()}
+        start = time.perf_counter()
+        if "engine" in sections:
+            print("wms bench: engine", file=sys.stderr, flush=True)
+            result["engine"] = bench_engine(args.quick, args.seed)
+        if "ros" in sections:
+            domain = args.domain_id if args.domain_id is not None else default_domain_id()
+            print(f"wms bench: ros (ROS_DOMAIN_ID={domain})", file=sys.stderr, flush=True)
+            result["ros"] = bench_ros(args.quick, domain, args.ros_slots)
+        if "peers" in sections:
+            result["peers"] = bench_peers(args.quick, args.seed, args.tasks, args.replications)
+        result["bench_wall_s"] = time.perf_counter() - start
+    except (RuntimeError, OSError, subprocess.SubprocessError) as e:
+        print(f"wms bench: {e}", file=sys.stderr)
+        return 1
+    text = json.dumps(_finite(result), indent=2)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    print(text)
+    return 0
