@@ -15,11 +15,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sim_warehouse.config import WarehouseConfig
+from sim_warehouse.config import Layout, WarehouseConfig
 
 from .env import WarehouseVecEnv
+from .observation import encode
+from .policies import Policy
 from .ppo import PPO, PPOConfig
 from .reward import RewardConfig
+from .view import SlotView
 
 #: evaluation seeds start here; training seeds stay far below it
 EVAL_SEED_BASE = 1_000_000
@@ -126,3 +129,15 @@ def load_agent(path: Path) -> tuple[PPO, dict]:
         return PPO.from_state_dict(state["agent"]), state
     except (KeyError, TypeError, RuntimeError) as e:
         raise ValueError(f"checkpoint {str(path)!r}: damaged agent state ({e})") from None
+
+
+def agent_policy(agent: PPO, observation: str, layout: Layout,
+                 deterministic: bool = True) -> Policy:
+    """A trained agent as a heuristic-shaped Policy (view, mask) -> kinds, for the runner,
+    the evaluation and the node; it acts without learning (the normaliser stays fixed)."""
+
+    def act(view: SlotView, mask: np.ndarray) -> np.ndarray:
+        obs = encode(observation, view, layout)
+        return agent.act(obs, mask, learn=False, deterministic=deterministic).astype(np.int8)
+
+    return act

@@ -56,6 +56,8 @@ COMMANDS = {
     "replay": "republish an MCAP recording, as `ros2 bag play` does",
     "analyze": "queueing theory of a preset: mu_k, rho, eqs 1 and 6-8, the exact CTMC",
     "train": "train the PPO agents, federated (FedAvg) or each alone (DL)",
+    "evaluate": "mean queue, reward, throughput, utilisation of a policy, with 95% CIs",
+    "optimal": "solve a small slotted warehouse MDP exactly: the optimal average queue",
     "reproduce": "reproduce the paper's experiments and figures",
     "bench": "measure speed and memory side by side, JSON out",
 }
