@@ -1,14 +1,19 @@
 """Environments for learning agents.
 
-`WarehouseVecEnv`: N warehouses on one batched engine, the fast path for training.
-`WarehouseEnv`: one warehouse as a Gymnasium environment (passes `check_env`), so other
-RL libraries can use the simulator. `GymVecEnv`: any Gymnasium environments with Discrete
+`WarehouseVecEnv`: N warehouses on one batched engine, the fast path for training. A
+warehouse does not restart: the environment is continuing, as the live report stream
+the WMS node learns from is, and an "episode" is a window of `episode_slots` slots for
+statistics (info["episode_end"]), never a reset. So a ROS run and an in-process run see
+the same process, and the long-run average queue is what is learned.
+`WarehouseEnv`: one warehouse as an episodic Gymnasium environment (passes `check_env`):
+each episode starts empty and is truncated after `episode_slots` slots, so other RL
+libraries can use the simulator. `GymVecEnv`: any Gymnasium environments with Discrete
 or MultiDiscrete actions (masks from `info["action_mask"]` when present) behind the same
 batched interface, so the PPO here is not welded to this simulator.
 
 Batched interface: reset() -> (obs, mask); step(actions) -> (obs, mask, reward,
-terminated, truncated, info), with automatic reset; info["final_obs"] holds the last observation of
-the environments that just ended. Masks are (N, dims, max choices) bool.
+terminated, truncated, info), resetting ended environments itself; info["final_obs"]
+holds the last observation of those that just ended. Masks are (N, dims, max choices) bool.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from .view import N_ACTIONS, action_mask
 
 
 class WarehouseVecEnv:
-    """Episodes of cfg.episode_slots slots, all warehouses in step; each starts empty."""
+    """N continuing warehouses in step, starting empty at reset()."""
 
     def __init__(self, configs: list[WarehouseConfig], seed: int, observation: str = "paper",
                  reward_cfg: RewardConfig | None = None):
@@ -37,31 +42,26 @@ class WarehouseVecEnv:
         self.num_envs = self.engine.n
         self.nvec = [N_ACTIONS] * self.engine.k
         self.obs_dim = observation_size(observation, self.engine.k)
-        self._episode_start = 0
+        self._start = 0
 
     def _observe(self):
-        view = self.engine.view()
-        return view, encode(self.observation, view, self.engine.layout), action_mask(view)
+        self.view = self.engine.view()
+        return encode(self.observation, self.view, self.engine.layout), action_mask(self.view)
 
     def reset(self):
         self.engine.reset()
-        self._episode_start = self.engine.slot
-        self.view, obs, mask = self._observe()
-        return obs, mask
+        self._start = self.engine.slot
+        return self._observe()
 
     def step(self, actions: np.ndarray):
         step = self.engine.step(np.asarray(actions, np.int8))
         r = reward(self.reward_cfg, step.dispatch.counts, step.queue_after)
         info = {"queue": step.queue_after.sum(1), "dispatched": step.dispatch.counts,
-                "completed": step.completed, "refused": step.dispatch.refused}
-        ended = self.engine.slot - self._episode_start >= self.episode_slots
-        truncated = np.full(self.num_envs, ended)
-        if ended:
-            _, info["final_obs"], _ = self._observe()
-            obs, mask = self.reset()
-        else:
-            self.view, obs, mask = self._observe()
-        return obs, mask, r, np.zeros(self.num_envs, bool), truncated, info
+                "completed": step.completed, "refused": step.dispatch.refused,
+                "episode_end": (self.engine.slot - self._start) % self.episode_slots == 0}
+        obs, mask = self._observe()
+        never = np.zeros(self.num_envs, bool)
+        return obs, mask, r, never, never, info
 
 
 class WarehouseEnv(gym.Env):
@@ -86,15 +86,16 @@ class WarehouseEnv(gym.Env):
         if self._env is None or seed is not None:
             s = int(self.np_random.integers(2**31)) if seed is None else seed
             self._env = WarehouseVecEnv([self.config], s, self._observation, self._reward_cfg)
-        obs, mask = self._env.reset()
-        return obs[0], {"action_mask": mask[0]}
+        obs, _ = self._env.reset()
+        self._slots = 0
+        return obs[0], {"action_mask": self._env_mask()}
 
     def step(self, action):
-        obs, _, r, term, trunc, info = self._env.step(np.asarray(action).reshape(1, -1))
-        if trunc[0]:  # Gymnasium leaves the reset to the caller: report the final state
-            obs = info["final_obs"]
+        obs, _, r, _, _, info = self._env.step(np.asarray(action).reshape(1, -1))
+        self._slots += 1
+        truncated = self._slots >= self.config.episode_slots   # the time limit
         out = {"action_mask": self._env_mask(), "queue": int(info["queue"][0])}
-        return obs[0], float(r[0]), bool(term[0]), bool(trunc[0]), out
+        return obs[0], float(r[0]), False, truncated, out
 
     def _env_mask(self) -> np.ndarray:
         return action_mask(self._env.engine.view())[0]

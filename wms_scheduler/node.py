@@ -3,29 +3,46 @@
 Subscribes to `report` (WarehouseReport), decides with the policy named by the `policy`
 parameter, publishes `assignments` (AssignmentArray) for the same slot and `queue`
 (QueueState: Q_I, Q_O, I, O, reward, episode statistics).
+
+`policy:=ppo` runs a PPO agent: `mode:=act` loads `checkpoint` and only acts (a new
+`checkpoint` can be set at run time; a bad one is refused and the old policy stays);
+`mode:=learn` trains online from the report stream, saving `checkpoint` every
+`checkpoint_every` updates, and resumes from it after a restart. `ppo.*` parameters are
+the PPOConfig of a new agent; `policy_seed` seeds it.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 import rclpy
+import torch
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from wms_msgs.msg import AssignmentArray, QueueState, WarehouseReport
 
 from sim_warehouse.config import ConfigError
+from wms_scheduler.observation import observation_size
 from wms_scheduler.policies import HEURISTICS, make_policy
+from wms_scheduler.ppo import PPO, PPOConfig
 from wms_scheduler.reward import RewardConfig
 from wms_scheduler.scheduler import Scheduler
+from wms_scheduler.trainer import OnlineLearner, agent_policy, load_agent_for, save_checkpoint
+from wms_scheduler.view import N_ACTIONS
 from wms_tools import qos, ros_convert, ros_params
 from wms_tools.logging_once import OnceLogger
 
+MODES = ("act", "learn")
+PPO_FIELDS = {k: v.default for k, v in PPOConfig.__dataclass_fields__.items()
+              if k not in ("hidden", "seed")}
 NODE_DEFAULTS = {"policy": "fcfs_fastest", "policy_seed": -1, "observation": "paper",
                  "reward.kind": "paper", "reward.k1": 1.0, "reward.k2": 1.0,
-                 "wait_for_recorder": False, "startup_timeout_s": 60.0}
+                 "mode": "act", "checkpoint": "", "checkpoint_every": 1, "torch_threads": 1,
+                 "wait_for_recorder": False, "startup_timeout_s": 60.0,
+                 **{f"ppo.{k}": v for k, v in PPO_FIELDS.items()}}
 
 
 class WmsScheduler(Node):
@@ -33,38 +50,85 @@ class WmsScheduler(Node):
         super().__init__("wms_scheduler")
         self.cfg = ros_params.warehouse_config(self)
         p = ros_params.declare(self, NODE_DEFAULTS)
+        self.opts = p
         try:
             reward_cfg = RewardConfig(p["reward.kind"], float(p["reward.k1"]),
                                       float(p["reward.k2"]))
         except (ValueError, TypeError) as e:
             raise ConfigError(str(e)) from None
-        seed = p["policy_seed"] if p["policy_seed"] >= 0 else self.cfg.seed
-        try:
-            policy = make_policy(p["policy"], self.cfg.layout, seed)
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-        self.scheduler = Scheduler(self.cfg, policy, reward_cfg)
-        self.opts = p
+        self.learner: OnlineLearner | None = None
+        self.saved_updates = 0
+        policy = self.make_policy(p)
+        on_reward = self.learner.reward if self.learner else None
+        self.scheduler = Scheduler(self.cfg, policy, reward_cfg, on_reward)
         self.matched = False
         self.log = OnceLogger(self.get_logger())
         self.add_on_set_parameters_callback(self.on_set_parameters)
         self.assign_pub = self.create_publisher(AssignmentArray, "assignments", qos.SLOT_TOPICS)
         self.queue_pub = self.create_publisher(QueueState, "queue", qos.SLOT_TOPICS)
         self.create_subscription(WarehouseReport, "report", self.on_report, qos.SLOT_TOPICS)
-        self.get_logger().info(f"{self.cfg.name}: policy {p['policy']}")
+        mode = f" ({p['mode']}, checkpoint {p['checkpoint']!r})" if p["policy"] == "ppo" else ""
+        self.get_logger().info(f"{self.cfg.name}: policy {p['policy']}{mode}")
+
+    @property
+    def seed(self) -> int:
+        return self.opts["policy_seed"] if self.opts["policy_seed"] >= 0 else self.cfg.seed
+
+    def make_policy(self, p: dict):
+        """The start-up policy; ConfigError (exit 2, one line) for a bad name or checkpoint."""
+        if p["policy"] != "ppo":
+            try:
+                return make_policy(p["policy"], self.cfg.layout, self.seed)
+            except ValueError as e:
+                raise ConfigError(f"{e} or 'ppo'") from None
+        if p["mode"] not in MODES:
+            raise ConfigError(f"mode: {p['mode']!r}: expected one of {', '.join(MODES)}")
+        if not isinstance(p["torch_threads"], int) or p["torch_threads"] < 1:
+            raise ConfigError(f"torch_threads: {p['torch_threads']!r}: must be an integer >= 1")
+        torch.set_num_threads(p["torch_threads"])
+        path = p["checkpoint"]
+        if p["mode"] == "act" or (path and Path(path).exists()):
+            try:
+                agent, observation = load_agent_for(path, self.cfg)
+            except ValueError as e:
+                raise ConfigError(f"checkpoint: {e}") from None
+            if p["mode"] == "act":
+                return agent_policy(agent, observation, self.cfg.layout)
+            self.get_logger().info(f"resuming from {path} after {agent.updates} updates")
+        else:
+            try:
+                config = PPOConfig(seed=self.seed, **{k: p[f"ppo.{k}"] for k in PPO_FIELDS})
+                obs_dim = observation_size(p["observation"], self.cfg.n_robots)
+            except (ValueError, TypeError) as e:
+                raise ConfigError(str(e)) from None
+            agent = PPO(obs_dim, [N_ACTIONS] * self.cfg.n_robots, config)
+            observation = p["observation"]
+        self.learner = OnlineLearner(agent, observation, self.cfg.layout, self.on_update)
+        self.saved_updates = agent.updates
+        return self.learner
 
     def on_set_parameters(self, params) -> SetParametersResult:
+        ppo = self.opts["policy"] == "ppo"
+        changes = {}
         for param in params:
-            if param.name == "policy" and param.value not in HEURISTICS:
-                return SetParametersResult(
-                    successful=False,
-                    reason=f"policy: {param.value!r}: unknown (known: {', '.join(HEURISTICS)})")
-            if param.name != "policy" and param.name in NODE_DEFAULTS:
+            if param.name == "policy" and not ppo and param.value in HEURISTICS:
+                changes["policy"] = make_policy(param.value, self.cfg.layout, self.seed)
+            elif param.name == "checkpoint" and ppo and self.opts["mode"] == "act":
+                try:
+                    agent, observation = load_agent_for(param.value, self.cfg)
+                except ValueError as e:
+                    self.get_logger().error(f"kept the previous policy: {e}")
+                    return SetParametersResult(successful=False, reason=str(e))
+                changes["policy"] = agent_policy(agent, observation, self.cfg.layout)
+            elif param.name == "policy":
+                return SetParametersResult(successful=False, reason=(
+                    f"policy: {param.value!r}: only a switch between heuristics "
+                    f"({', '.join(HEURISTICS)}) is possible at run time"))
+            elif param.name in NODE_DEFAULTS:
                 return SetParametersResult(successful=False,
                                            reason=f"{param.name}: read at start-up only")
-        for param in params:
-            if param.name == "policy":
-                self.scheduler.policy = make_policy(param.value, self.cfg.layout, self.cfg.seed)
+        if "policy" in changes:
+            self.scheduler.policy = changes["policy"]
         return SetParametersResult(successful=True)
 
     def on_report(self, msg: WarehouseReport) -> None:
@@ -85,6 +149,15 @@ class WmsScheduler(Node):
         self.queue_pub.publish(ros_convert.queue_stats_to_msg(
             decision.stats, self.cfg.warehouse_id, stamp))
 
+    def on_update(self, u: dict) -> None:
+        agent = self.learner.agent
+        self.get_logger().info(f"update {agent.updates}: {agent.steps} steps, policy loss "
+                               f"{u['policy_loss']:.4f}, value loss {u['value_loss']:.4f}, "
+                               f"entropy {u['entropy']:.3f}")
+        path = self.opts["checkpoint"]
+        if path and agent.updates - self.saved_updates >= self.opts["checkpoint_every"]:
+            save_checkpoint(Path(path), {**self.learner.state_dict(), "config": self.cfg})
+            self.saved_updates = agent.updates
 
     def wait_for_readers(self) -> None:
         """Before the first decision: wait until the sim (and the recorder) matched our

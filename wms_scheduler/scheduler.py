@@ -8,6 +8,7 @@ gets the decision already made for it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -48,9 +49,11 @@ def kind_counts(tasks: Tasks) -> np.ndarray:
 
 
 class Scheduler:
-    def __init__(self, cfg: WarehouseConfig, policy: Policy, reward_cfg: RewardConfig):
+    def __init__(self, cfg: WarehouseConfig, policy: Policy, reward_cfg: RewardConfig,
+                 on_reward: Callable[[float], None] | None = None):
         self.cfg = cfg
         self.policy = policy
+        self.on_reward = on_reward   # a learning policy's feedback, once per decided slot
         self.reward_cfg = reward_cfg
         self.queues = TaskQueues(1)
         self.last: Decision | None = None
@@ -89,6 +92,8 @@ class Scheduler:
         self.dispatched = d.counts
         queue_after = self.queues.length
         rew = float(reward(self.reward_cfg, d.counts, queue_after)[0])
+        if self.on_reward is not None:
+            self.on_reward(rew)
         assignments = [Assignment(int(k), int(d.task_id[0, k]), int(d.kind[0, k]))
                        for k in np.flatnonzero(d.kind[0])]
         stats = QueueStats(report.slot, int(queue_after[0, 0]), int(queue_after[0, 1]),

@@ -2,13 +2,15 @@
 
 "DL" (the paper's baseline): every warehouse trains its own agent on its own experience.
 Each warehouse gets `envs` parallel copies of itself, stepped together by one engine, and
-the policy forward is batched over them. A checkpoint (after an update) holds the agent
+the policy forward is batched over them. The warehouses run on (env.py: continuing); an
+episode is a window of episode_slots slots. A checkpoint (after an update) holds the agent
 and the whole environment state, so a resumed run continues exactly as if never stopped.
 """
 
 from __future__ import annotations
 
 import pickle
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,11 +20,11 @@ import torch
 from sim_warehouse.config import Layout, WarehouseConfig
 
 from .env import WarehouseVecEnv
-from .observation import encode
+from .observation import encode, observation_size
 from .policies import Policy
 from .ppo import PPO, PPOConfig
 from .reward import RewardConfig
-from .view import SlotView
+from .view import N_ACTIONS, SlotView
 
 #: evaluation seeds start here; training seeds stay far below it
 EVAL_SEED_BASE = 1_000_000
@@ -74,25 +76,23 @@ class WarehouseLearner:
             self.agent.record(r, term, trunc, info.get("final_obs"))
             self._reward_sum += r
             self._queue_sum += info["queue"]
-            for i in np.flatnonzero(term | trunc):
-                self.log.append(EpisodeLog(self.episodes, float(self._reward_sum[i]),
-                                           float(self._queue_sum[i] / self.env.episode_slots),
-                                           self.agent.steps))
-                self.episodes += 1
-                self._reward_sum[i] = self._queue_sum[i] = 0.0
+            if info["episode_end"]:   # every copy's window ends in the same slot
+                for i in range(self.env.num_envs):
+                    self.log.append(EpisodeLog(self.episodes, float(self._reward_sum[i]),
+                                               float(self._queue_sum[i] / self.env.episode_slots),
+                                               self.agent.steps))
+                    self.episodes += 1
+                self._reward_sum[:] = self._queue_sum[:] = 0.0
         return self.agent.update(self.obs)
 
     # Checkpoints ------------------------------------------------------------------
     def save(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
         state = {"agent": self.agent.state_dict(), "env": pickle.dumps(self.env),
                  "obs": self.obs, "mask": self.mask, "episodes": self.episodes,
                  "log": [vars(e) for e in self.log], "reward_sum": self._reward_sum,
                  "queue_sum": self._queue_sum, "config": self.config,
                  "observation": self.env.observation}
-        tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)  # atomic: a crash mid-save leaves the previous checkpoint
+        save_checkpoint(path, state)
 
     @classmethod
     def load(cls, path: Path) -> WarehouseLearner:
@@ -122,6 +122,19 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
+def load_agent_for(path: Path, cfg: WarehouseConfig) -> tuple[PPO, str]:
+    """The agent of a checkpoint and its observation name, checked to fit cfg's fleet;
+    ValueError with one line if the file is missing, damaged or of another shape."""
+    agent, state = load_agent(path)
+    observation = state.get("observation", "paper")
+    want = (observation_size(observation, cfg.n_robots), [N_ACTIONS] * cfg.n_robots)
+    if (agent.obs_dim, agent.nvec) != want:
+        raise ValueError(f"checkpoint {str(path)!r}: agent {agent.architecture_id} does not fit "
+                         f"{cfg.name} ({cfg.n_robots} robots, {observation} observation of "
+                         f"{want[0]} values)")
+    return agent, observation
+
+
 def load_agent(path: Path) -> tuple[PPO, dict]:
     """The agent of a checkpoint, and the rest of the checkpoint (config, observation)."""
     state = load_checkpoint(path)
@@ -141,3 +154,45 @@ def agent_policy(agent: PPO, observation: str, layout: Layout,
         return agent.act(obs, mask, learn=False, deterministic=deterministic).astype(np.int8)
 
     return act
+
+
+class OnlineLearner:
+    """PPO learning from a stream of decisions, one warehouse: the WMS node in learn mode.
+
+    Called like a Policy for every slot; `reward()` closes the slot's step. The calls
+    reach the agent in the order WarehouseLearner makes them (act, record, update when
+    the rollout is full, act), so a lockstep ROS run and an in-process run with one
+    parallel warehouse and the same seeds give the same weights.
+    """
+
+    def __init__(self, agent: PPO, observation: str, layout: Layout,
+                 on_update: Callable[[dict], None] | None = None):
+        self.agent, self.observation, self.layout = agent, observation, layout
+        self.on_update = on_update   # gets each update's statistics, before the next act
+        self._reward: float | None = None
+
+    def __call__(self, view: SlotView, mask: np.ndarray) -> np.ndarray:
+        obs = encode(self.observation, view, self.layout)
+        if self._reward is not None:
+            self.agent.record(np.array([self._reward]), np.zeros(1, bool), np.zeros(1, bool))
+            self._reward = None
+            if self.agent.ready:
+                stats = self.agent.update(obs)
+                if self.on_update is not None:   # a checkpoint here resumes exactly
+                    self.on_update(stats)
+        return self.agent.act(obs, mask).astype(np.int8)
+
+    def reward(self, r: float) -> None:
+        self._reward = float(r)
+
+    def state_dict(self) -> dict:
+        return {"agent": self.agent.state_dict(), "observation": self.observation}
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temporary file, then rename: a crash mid-save keeps the old file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
