@@ -33,7 +33,8 @@ def test_ros_graph_gives_the_in_process_trajectory(tmp_path, policy):
                                  qos.SLOT_TOPICS)
         wms = start(node_command("wms_scheduler", policy=policy, wait_for_recorder=True), env,
                     tmp_path / "wms.log")
-        sim = start(node_command("sim_warehouse", max_slots=SLOTS, wait_for_recorder=True),
+        sim = start(node_command("sim_warehouse", max_slots=SLOTS, wait_for_recorder=True,
+                                 lockstep_timeout_s=30.0),
                     env, tmp_path / "sim.log")
         try:
             assert spin_until(executor, lambda: len(queue) >= SLOTS, timeout=60), (
