@@ -1,0 +1,230 @@
+"""``./wms evaluate``: a policy's mean queue, wait, throughput, utilisation and reward, with
+95% confidence intervals over independent episodes on evaluation seeds.
+
+The numbers come from :func:`wms_scheduler.evaluation.evaluate`; this module reads the
+arguments, picks the policy (:func:`wms_scheduler.evaluation.resolve_policies`) and prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from sim_warehouse.config import ConfigError, load_preset
+from sim_warehouse.theory import warehouse_analysis
+from wms_scheduler.evaluation import METRICS, evaluate, resolve_policies
+from wms_scheduler.policies import HEURISTICS
+from wms_scheduler.reward import REWARD_KINDS, RewardConfig
+from wms_tools import workspace
+from wms_tools.cmd_analyze import _parse_rates
+
+PROG = "wms evaluate"
+
+_METRIC_KEYS = "\n".join(f"    {k:<27}{v}" for k, v in METRICS.items())
+
+EPILOG = f"""\
+--policy takes
+    a heuristic:          {', '.join(HEURISTICS)};
+    a checkpoint file:    DIR/warehouse_<m>/checkpoint.pt of `./wms train`; its agent
+                          schedules every warehouse evaluated (most probable action);
+    a run directory:      DIR of `./wms train`; each warehouse its own checkpoint.
+A checkpoint must fit the warehouse's fleet size (one observation entry and one action
+per robot).
+
+An episode is cfg.episode_slots slots from an empty warehouse, as in training. Every
+statistic is averaged within an episode, then over --episodes independent episodes, with
+a Student t 95% interval over the episode means. Engine seeds are 1000000 + 1000 SEED + g
+(g: the engine, one per fleet size), above every training seed. The same arguments give
+the same numbers; the same preset, rates, warehouses and seed give every policy the same
+arrivals (paired comparisons); --warehouse or --rates change the batch and so the draws.
+
+JSON (--json): one object with the keys
+    policy, preset, warehouse  the arguments (warehouse: m or null for all)
+    rates_override             [LI, LO] or null
+    episodes, seed, warmup_slots, confidence (0.95)
+    reward                     {{kind, k1, k2}}
+    warehouses                 one entry per warehouse evaluated:
+    warehouse, warehouse_id    "warehouse_<m>", m
+    lambda_I_per_min, lambda_O_per_min
+    rho, stable                lambda / sum mu_k (route model, as `./wms analyze`), rho < 1
+    policy_source              {{kind: "heuristic" | "checkpoint", name (heuristic or file),
+                               trained_on: the checkpoint's warehouse or null}}
+    episodes, slots, engine_seed
+                               episodes, counted slots per episode, the engine's seed
+    and for each statistic below {{mean, ci_half_width}} (ci_half_width null with 1 episode):
+{_METRIC_KEYS}
+    theory                     {{ctmc_lq, eq7_lq, eq1_lq}} of `./wms analyze` (null if rho >= 1):
+                               mean waiting tasks of continuous-time models. Not the same
+                               quantity as mean_queue, which counts right after each
+                               decision: the slotted run's time average of waiting tasks is
+                               about mean_queue + lambda slot_s / 2 (arrivals wait for the
+                               next decision), and slotting lengthens service too
+    warnings                   list of strings, e.g. "unstable: rho = 1.07 >= 1 (...)": the
+                               queue then grows through the episode and its mean depends on
+                               the episode length (also on stderr)
+
+Exit status: 0 ok, 2 bad usage or bad input (one line naming the key and the value).
+"""
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=workspace.COMMANDS["evaluate"],
+                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", required=True, metavar="NAME_OR_PATH",
+                   help="heuristic name, checkpoint file or `./wms train` run directory")
+    p.add_argument("--preset", default="paper", metavar="NAME_OR_PATH",
+                   help="preset name (config/<name>.yaml) or a YAML path (default: paper)")
+    p.add_argument("--warehouse", type=int, metavar="M", help="evaluate warehouse M only")
+    p.add_argument("--rates", metavar="LI,LO",
+                   help="override every warehouse's lambda_I,lambda_O [tasks/min]")
+    p.add_argument("--episodes", type=int, default=30, help="episodes per warehouse (default 30)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
+    p.add_argument("--warmup", type=int, default=0, metavar="SLOTS",
+                   help="slots at the start of each episode left out of the statistics")
+    p.add_argument("--reward", choices=REWARD_KINDS, default="paper",
+                   help="reward reported (default paper: eq 11)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads for a checkpoint")
+    p.add_argument("--json", action="store_true", help="print one JSON object and nothing else")
+    return p
+
+
+def _configs(preset: str, warehouse: int | None, rates: tuple[float, float] | None):
+    cfgs = load_preset(preset)
+    if warehouse is not None:
+        ids = [c.warehouse_id for c in cfgs]
+        if warehouse not in ids:
+            raise ConfigError(f"--warehouse: {warehouse}: preset {preset!r} has warehouses "
+                              f"{', '.join(map(str, ids))}")
+        cfgs = [c for c in cfgs if c.warehouse_id == warehouse]
+    if rates is not None:
+        cfgs = [c.replace(rate_storage_per_min=rates[0], rate_retrieval_per_min=rates[1])
+                for c in cfgs]
+    return cfgs
+
+
+def _num(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def prepare(args):
+    """Configurations, policies and reward of the arguments; ValueError (ConfigError, the
+    checkpoint loader's reasons) on bad input, before anything runs."""
+    rates = _parse_rates(args.rates) if args.rates is not None else None
+    for key in ("episodes", "threads"):
+        if getattr(args, key) < 1:
+            raise ConfigError(f"--{key}: {getattr(args, key)}: must be >= 1")
+    if args.seed < 0:
+        raise ConfigError(f"--seed: {args.seed}: must be >= 0")
+    cfgs = _configs(args.preset, args.warehouse, rates)
+    for cfg in cfgs:
+        if not 0 <= args.warmup < cfg.episode_slots:
+            raise ConfigError(f"--warmup: {args.warmup}: must be in [0, episode_slots = "
+                              f"{cfg.episode_slots})")
+    reward_cfg = RewardConfig(args.reward)
+    policies, sources = resolve_policies(args.policy, cfgs, args.seed)
+    return rates, cfgs, policies, sources, reward_cfg
+
+
+def run(args, prepared) -> dict:
+    """The --json object."""
+    rates, cfgs, policies, sources, reward_cfg = prepared
+    import torch  # the agents' forward passes; small networks want one thread
+
+    torch.set_num_threads(args.threads)
+    results = evaluate(cfgs, policies, episodes=args.episodes, seed=args.seed,
+                       reward_cfg=reward_cfg, warmup=args.warmup)
+    out = []
+    for res, src in zip(results, sources):
+        cfg = res.config
+        theory = warehouse_analysis(cfg)
+        entry = {
+            "warehouse": cfg.name, "warehouse_id": cfg.warehouse_id,
+            "lambda_I_per_min": cfg.rate_storage_per_min,
+            "lambda_O_per_min": cfg.rate_retrieval_per_min,
+            "rho": res.rho, "stable": res.rho < 1,
+            "policy_source": src._asdict(),
+            "episodes": res.episodes, "slots": res.slots, "engine_seed": res.engine_seed,
+        }
+        for k, est in res.estimates.items():
+            entry[k] = {"mean": est.mean, "ci_half_width": _num(est.half_width)}
+        entry["theory"] = {k: theory[k] for k in ("ctmc_lq", "eq7_lq", "eq1_lq")}
+        # only the route model's instability matters to a run (analyze also notes eq 6's)
+        entry["warnings"] = [m for m in theory["warnings"] if m.startswith("unstable:")]
+        out.append(entry)
+    return {"policy": args.policy, "preset": str(args.preset), "warehouse": args.warehouse,
+            "rates_override": list(rates) if rates is not None else None,
+            "episodes": args.episodes, "seed": args.seed, "warmup_slots": args.warmup,
+            "confidence": 0.95, "reward": vars(reward_cfg), "warehouses": out}
+
+
+def _pm(stat: dict) -> str:
+    """mean ± half-width, the mean to the half-width's second significant digit."""
+    m, h = stat["mean"], stat["ci_half_width"]
+    if h is None or h <= 0:
+        return f"{m:.4g}"
+    decimals = max(0, 1 - math.floor(math.log10(h)))
+    return f"{m:.{decimals}f} ± {h:.{decimals}f}"
+
+
+_ROWS = (("mean queue", "mean_queue"), ("wait [s]", "mean_wait_s"),
+         ("throughput [/min]", "throughput_per_min"),
+         ("arrivals [/min]", "arrival_rate_per_min"), ("utilisation", "utilization"),
+         ("reward per slot", "reward_per_slot"), ("episode reward", "episode_reward"))
+
+
+def _print_table(result: dict) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    ws = result["warehouses"]
+    table = Table(title=f"wms evaluate: {escape(result['policy'])} on preset "
+                        f"{escape(result['preset'])}, {result['episodes']} episodes, "
+                        f"seed {result['seed']}")
+    table.add_column("quantity", style="bold", no_wrap=True)
+    for w in ws:
+        table.add_column(w["warehouse"], justify="right")
+    table.add_row(escape("lambda_I, _O [/min]"),
+                  *(f"{w['lambda_I_per_min']:g}, {w['lambda_O_per_min']:g}" for w in ws))
+    table.add_row("rho", *(f"{w['rho']:.3f}" for w in ws))
+    table.add_section()
+    for label, key in _ROWS:
+        table.add_row(escape(label), *(escape(_pm(w[key])) for w in ws))
+    table.add_section()
+    for label, key in (("theory Lq: CTMC", "ctmc_lq"), ("theory Lq: eq 1", "eq1_lq")):
+        table.add_row(label, *("inf" if w["theory"][key] is None else f"{w['theory'][key]:.3g}"
+                               for w in ws))
+    console = Console()
+    console.print(table)
+    console.print("± is the 95% t interval over episodes. The mean queue counts waiting tasks "
+                  "right after each decision; the theory rows are continuous-time models "
+                  "(see --help).", highlight=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:           # --help (0) or a usage error (2, already printed)
+        return exc.code if isinstance(exc.code, int) else 2
+    try:
+        prepared = prepare(args)
+    except ValueError as exc:           # ConfigError and the checkpoint loader's reasons
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+    result = run(args, prepared)
+    for w in result["warehouses"]:
+        for msg in w["warnings"]:
+            print(f"{PROG}: warning: {w['warehouse']}: {msg}; the queue grows through the "
+                  "episode, its mean depends on the episode length", file=sys.stderr)
+    if args.json:
+        print(json.dumps(result, indent=2, allow_nan=False))
+    else:
+        _print_table(result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
