@@ -91,7 +91,7 @@ def test_the_agent_learns_any_gymnasium_env_with_discrete_actions(dims):
                     seed=0)
     agent = PPO(env.obs_dim, env.nvec, cfg)
     obs, mask = env.reset()
-    for _ in range(15):
+    for _ in range(30):
         while not agent.ready:
             action = agent.act(obs, mask)
             obs, mask, r, term, trunc, info = env.step(action)

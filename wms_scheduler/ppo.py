@@ -54,6 +54,10 @@ class PPOConfig:
     """linearly anneal the learning rate to 0 over `total_updates`"""
     norm_obs: bool = True
     """running mean/std normalisation of observations (saved with the model)"""
+    norm_reward: bool = True
+    """divide rewards by the running std of the discounted return, so the value targets
+    stay near 1 whatever the reward's scale (eq 11 gives returns of hundreds, whose value
+    gradients would otherwise swamp the policy's under the shared gradient clipping)"""
     seed: int = 0
     """seeds the weights, the action sampling and the minibatch shuffling"""
 
@@ -169,6 +173,8 @@ class PPO:
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=c.learning_rate, eps=1e-5,
                                           fused=True)
         self.obs_rms = RunningMeanStd((obs_dim,))
+        self.return_rms = RunningMeanStd(())
+        self.returns: np.ndarray | None = None   # running discounted return per environment
         self.sample_gen = torch.Generator().manual_seed(c.seed + 1)
         self.shuffle_rng = np.random.default_rng(c.seed + 2)
         self.rollout = Rollout()
@@ -219,14 +225,23 @@ class PPO:
         observation is bootstrapped into the reward, as if the episode went on."""
         x, m, action, logp, value = self._pending
         self._pending = None
-        reward = torch.as_tensor(np.asarray(reward, np.float32)).clone()
         truncated = np.asarray(truncated, bool) & ~np.asarray(terminated, bool)
+        ended = np.asarray(terminated, bool) | truncated
+        reward = np.asarray(reward, np.float64)
+        if self.config.norm_reward:
+            if self.returns is None:
+                self.returns = np.zeros(len(reward))
+            self.returns = self.returns * self.config.gamma + reward
+            self.return_rms.update(self.returns)
+            self.returns[ended] = 0.0
+            reward = reward / np.sqrt(self.return_rms.var + 1e-8)
+        reward = torch.as_tensor(reward.astype(np.float32))
         if truncated.any() and final_obs is not None:
             with torch.no_grad():
                 fin = self._obs(np.asarray(final_obs)[truncated], learn=False)
                 bootstrap = self.config.gamma * self.net.value(fin).squeeze(-1)
                 reward[torch.as_tensor(truncated)] += bootstrap
-        done = torch.as_tensor(np.asarray(terminated, bool) | truncated, dtype=torch.float32)
+        done = torch.as_tensor(ended, dtype=torch.float32)
         r = self.rollout
         for lst, v in ((r.obs, x), (r.mask, m), (r.action, action), (r.logp, logp),
                        (r.value, value), (r.reward, reward), (r.done, done)):
@@ -314,7 +329,8 @@ class PPO:
             "config": asdict(self.config),
             "obs_dim": self.obs_dim, "nvec": self.nvec,
             "net": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
-            "obs_rms": self.obs_rms.state_dict(),
+            "obs_rms": self.obs_rms.state_dict(), "return_rms": self.return_rms.state_dict(),
+            "returns": None if self.returns is None else self.returns.copy(),
             "sample_gen": self.sample_gen.get_state(),
             "shuffle_rng": self.shuffle_rng.bit_generator.state,
             "updates": self.updates, "steps": self.steps, "total_updates": self.total_updates,
@@ -328,6 +344,8 @@ class PPO:
         self.net.load_state_dict(d["net"])
         self.optimizer.load_state_dict(d["optimizer"])
         self.obs_rms.load_state_dict(d["obs_rms"])
+        self.return_rms.load_state_dict(d["return_rms"])
+        self.returns = None if d["returns"] is None else np.array(d["returns"])
         self.sample_gen.set_state(d["sample_gen"])
         self.shuffle_rng.bit_generator.state = d["shuffle_rng"]
         self.updates, self.steps = d["updates"], d["steps"]
