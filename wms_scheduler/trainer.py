@@ -30,7 +30,14 @@ from .view import N_ACTIONS, SlotView
 EVAL_SEED_BASE = 1_000_000
 
 
+#: training seeds (--seed) stay below this, so train_seed stays below EVAL_SEED_BASE
+MAX_TRAIN_SEED = 999
+
+
 def train_seed(seed: int, warehouse_id: int) -> int:
+    if not 0 <= seed <= MAX_TRAIN_SEED:
+        raise ValueError(f"seed: {seed}: training seeds run from 0 to {MAX_TRAIN_SEED}, "
+                         "so they never meet the evaluation seeds")
     return seed * 1000 + warehouse_id
 
 

@@ -23,7 +23,7 @@ from sim_warehouse.config import ConfigError, load_preset
 from wms_scheduler.observation import OBSERVATIONS
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
-from wms_scheduler.trainer import WarehouseLearner
+from wms_scheduler.trainer import WarehouseLearner, train_seed
 from wms_tools import plots, workspace
 from wms_tools.cmd_launch import new_run_dir
 
@@ -73,6 +73,7 @@ def main(argv: list[str]) -> int:
         configs = load_preset(args.preset)
         ppo = ppo_config(args)
         reward_cfg = RewardConfig(args.reward)
+        train_seed(args.seed, 0)   # in range, or the one-line error below
         for key in ("episodes", "envs", "threads"):
             if getattr(args, key) < 1:
                 raise ConfigError(f"--{key}: {getattr(args, key)}: must be >= 1")

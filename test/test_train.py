@@ -1,0 +1,48 @@
+"""./wms train: the files it writes, resume, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+
+from sim_warehouse.config import load_preset
+from wms_scheduler.trainer import load_agent_for
+from wms_tools import cmd_train, workspace
+
+WMS = str(workspace.ROOT / "wms")
+
+
+def _train(*args, timeout=300):
+    return subprocess.run([WMS, "train", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_train_writes_logs_checkpoints_and_a_plot_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    run = _train("--episodes", "2", "--envs", "2", "--rollout-steps", "128", "--out", str(out))
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert (out / "training.png").stat().st_size > 10_000
+    for cfg in load_preset("paper"):
+        rows = list(csv.DictReader(open(out / cfg.name / "log.csv")))
+        # 2 copies end their 720-slot window together: episodes come in pairs
+        assert len(rows) == summary["warehouses"][cfg.name]["episodes"] >= 2
+        assert all(float(r["mean_queue"]) >= 0 for r in rows)
+        agent, _ = load_agent_for(out / cfg.name / "checkpoint.pt", cfg)
+        assert agent.steps == summary["warehouses"][cfg.name]["steps"]
+    again = _train("--episodes", "4", "--envs", "2", "--rollout-steps", "128", "--out",
+                   str(out), "--resume")
+    assert again.returncode == 0, again.stderr[-2000:]
+    rows = list(csv.DictReader(open(out / "warehouse_1" / "log.csv")))
+    assert [int(r["episode"]) for r in rows] == list(range(len(rows))) and len(rows) >= 4
+
+
+def test_bad_training_input_exits_2_with_one_line(tmp_path, capsys):
+    for args, key in ((["--seed", "1000"], "seed: 1000"), (["--episodes", "0"], "--episodes"),
+                      (["--preset", "nowhere"], "nowhere"),
+                      (["--learning-rate", "-1"], "learning_rate")):
+        assert cmd_train.main([*args, "--out", str(tmp_path / "x")]) == 2, args
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and key in err, err
+    assert not (tmp_path / "x").exists()
