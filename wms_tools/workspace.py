@@ -60,6 +60,7 @@ COMMANDS = {
     "optimal": "solve a small slotted warehouse MDP exactly: the optimal average queue",
     "reproduce": "reproduce the paper's experiments and figures",
     "bench": "measure speed and memory side by side, JSON out",
+    "keys": "create, list and revoke the federation's Ed25519 signing keys and allow-list",
 }
 
 # Set by the launcher in the environment of the venv process it execs, so that process

@@ -1,0 +1,88 @@
+"""Aggregation rules: FedAvg (paper eq 18) and robust alternatives, pure numpy.
+
+Each rule maps the updates of one round, ``[(named arrays, sample_count), ...]``, to one
+set of named arrays. Sums run in float64 over the updates in the order given (the server
+passes them sorted by warehouse id, so arrival order never changes a bit of the result);
+the result is float32, the wire type.
+
+    mean             eq 18: theta_G = (1 / M-bar) sum_m theta_m (sample counts ignored)
+    sample_weighted  McMahan et al.'s FedAvg: sum_m n_m theta_m / sum_m n_m
+    median           coordinate-wise median (mean of the two middle values for even M-bar)
+    trimmed_mean     coordinate-wise: drop the floor(trim * M-bar) largest and as many
+                     smallest values, average the rest
+
+The robust rules tolerate a minority of arbitrary updates per coordinate: the median up to
+(M-bar - 1) // 2, the trimmed mean up to floor(trim * M-bar). With M-bar = 3 and trim < 1/3
+the trimmed mean trims nothing and is the mean.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+RULES = ("mean", "sample_weighted", "median", "trimmed_mean")
+"""The rule names, as in ``wms_msgs/FedRound.aggregation``."""
+
+Arrays = Mapping[str, np.ndarray]
+
+
+def check_rule(rule: str, trim: float = 0.0) -> None:
+    """ValueError naming the value when a rule or trim fraction is unusable."""
+    if rule not in RULES:
+        raise ValueError(f"aggregation {rule!r}: expected one of {', '.join(RULES)}")
+    if not 0.0 <= trim < 0.5:
+        raise ValueError(f"trim {trim!r}: expected a fraction in [0, 0.5)")
+
+
+def aggregate(updates: Sequence[tuple[Arrays, int]], rule: str = "mean", *,
+              trim: float = 0.1) -> dict[str, np.ndarray]:
+    """Aggregate ``[(arrays, sample_count), ...]`` by ``rule`` (see the module docstring).
+
+    ``trim`` is the fraction cut from each end by "trimmed_mean" and ignored by the
+    others. ValueError when there is no update, names or shapes differ between updates,
+    or (sample_weighted) a count is negative or all are 0.
+    """
+    check_rule(rule, trim)
+    if not updates:
+        raise ValueError("no updates to aggregate")
+    first = updates[0][0]
+    for i, (arrays, _) in enumerate(updates[1:], 1):
+        if list(arrays) != list(first):
+            raise ValueError(f"update {i} has tensors {list(arrays)}, update 0 {list(first)}")
+        for name, a in arrays.items():
+            if np.shape(a) != np.shape(first[name]):
+                raise ValueError(f"update {i}: tensor {name!r} has shape {np.shape(a)}, "
+                                 f"update 0 {np.shape(first[name])}")
+    counts = np.array([float(n) for _, n in updates])
+    if rule == "sample_weighted" and (np.any(counts < 0) or counts.sum() <= 0):
+        raise ValueError(f"sample_weighted: sample counts {counts.tolist()} must be >= 0 "
+                         "and not all 0")
+    return {name: _combine([np.asarray(a[name], np.float64) for a, _ in updates],
+                           rule, counts, trim).astype(np.float32)
+            for name in first}
+
+
+def _combine(values: list[np.ndarray], rule: str, counts: np.ndarray,
+             trim: float) -> np.ndarray:
+    if rule == "mean":
+        return _ordered_sum(values, np.ones(len(values))) / len(values)
+    if rule == "sample_weighted":
+        return _ordered_sum(values, counts) / counts.sum()
+    stacked = np.stack(values)
+    if rule == "median":
+        return np.median(stacked, axis=0)
+    # the tolerance keeps e.g. 0.29 * 100 (28.999...) at the 29 the user means
+    cut = int(np.floor(trim * len(values) + 1e-9))
+    kept = np.sort(stacked, axis=0)[cut:len(values) - cut]
+    return _ordered_sum(list(kept), np.ones(len(kept))) / len(kept)
+
+
+def _ordered_sum(values: list[np.ndarray], weights: np.ndarray) -> np.ndarray:
+    # One left-to-right pass, so the result depends on the given order only (np.sum over
+    # a stacked axis may reorder additions with pairwise summation).
+    total = np.zeros_like(values[0])
+    for w, v in zip(weights, values):
+        total += w * v
+    return total

@@ -1,0 +1,242 @@
+"""One ``wms_msgs/ModelWeights`` message as plain data, its digest, and the PPO agent's weights.
+
+:class:`ModelWeights` has the message's fields (header aside) with ``data`` as a flat numpy
+float32 array; a node copies fields one to one. :class:`Architecture` is what two models
+must share to be averaged: the architecture id and the tensor names and shapes, in order.
+
+Only the policy and value networks' parameters travel (paper Alg. 2: theta and phi). The
+agent's mask buffer ``valid``, its observation normaliser and its optimizer moments stay
+local (DESIGN section 2).
+
+Digest (``ModelWeights.compute_digest``): sha256, hex, over the concatenation of
+
+    b"fed_wms.ModelWeights.v1\\n"
+    str(sender)  u32(round)  u64(sample_count)  str(architecture_id)
+    u32(len(tensors))  then per tensor: str(name)  u32(ndim)  u32(dim) for each dim
+    u64(len(data))  data as little-endian float32 bytes
+
+where integers are little-endian and ``str(s)`` is ``u32(len(utf8)) + utf8``. Length
+prefixes make the encoding unambiguous (no two field lists hash the same bytes).
+``header``, ``digest``, ``key_id`` and ``signature`` are not covered.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import struct
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+
+if TYPE_CHECKING:  # torch is heavy and only the agent conversion needs it
+    from fed_server.signing import SigningKey
+
+DIGEST_DOMAIN = b"fed_wms.ModelWeights.v1\n"
+SERVER_SENDER = "fed_server"
+_U32 = 2**32
+_U64 = 2**64
+
+
+class WeightsError(ValueError):
+    """Weights that do not fit: the message says which tensor or field and why."""
+
+
+class TensorSpec(NamedTuple):
+    """Name and shape of one tensor in ``ModelWeights.data`` (row-major float32)."""
+
+    name: str
+    shape: tuple[int, ...]
+
+    @property
+    def size(self) -> int:
+        return math.prod(self.shape)
+
+
+def warehouse_sender(warehouse_id: int) -> str:
+    """The ``sender`` of warehouse m's updates: ``"warehouse_<m>"``."""
+    return f"warehouse_{int(warehouse_id)}"
+
+
+def parse_sender(sender: str) -> int | None:
+    """m for ``"warehouse_<m>"`` (m a plain non-negative decimal), else None."""
+    prefix = "warehouse_"
+    tail = sender[len(prefix):] if sender.startswith(prefix) else ""
+    if not tail.isdigit() or not tail.isascii() or (len(tail) > 1 and tail[0] == "0"):
+        return None
+    return int(tail)
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """What a model must have to be averaged with ours: id, then tensor names and shapes."""
+
+    id: str
+    tensors: tuple[TensorSpec, ...]
+    """accepts any (name, shape) pairs; stored as TensorSpecs"""
+
+    def __post_init__(self):
+        object.__setattr__(self, "tensors", _specs(self.tensors))
+
+    @classmethod
+    def of(cls, arrays: Mapping[str, np.ndarray], architecture_id: str) -> Architecture:
+        """The architecture of named arrays, in the mapping's order."""
+        return cls(architecture_id, tuple(TensorSpec(k, tuple(int(d) for d in np.shape(v)))
+                                          for k, v in arrays.items()))
+
+    @classmethod
+    def of_agent(cls, agent) -> Architecture:
+        """The architecture of a ``wms_scheduler.ppo.PPO`` agent's policy and value nets."""
+        return cls.of(agent_weights(agent), agent.architecture_id)
+
+    @property
+    def size(self) -> int:
+        """Number of float32 values of one model."""
+        return sum(t.size for t in self.tensors)
+
+    @property
+    def nbytes(self) -> int:
+        return 4 * self.size
+
+
+def _specs(tensors: Iterable) -> tuple[TensorSpec, ...]:
+    out = []
+    for t in tensors:
+        name, shape = t
+        out.append(TensorSpec(str(name), tuple(int(d) for d in shape)))
+    return tuple(out)
+
+
+@dataclass(frozen=True, eq=False)  # eq would compare arrays elementwise
+class ModelWeights:
+    """The fields of ``wms_msgs/ModelWeights`` but the header.
+
+    ``tensors`` accepts any (name, shape) pairs and ``data`` any array-like; both are
+    normalised to tuples of :class:`TensorSpec` and a read-only flat float32 array.
+    Construction never checks that the tensors and the data agree (an untrusted message may
+    not): :meth:`arrays` does, and :mod:`fed_server.validation` reports it.
+    """
+
+    sender: str
+    round: int
+    sample_count: int
+    architecture_id: str
+    tensors: tuple[TensorSpec, ...]
+    data: np.ndarray
+    digest: str = ""
+    key_id: str = ""
+    signature: bytes = b""
+
+    def __post_init__(self):
+        data = np.array(self.data, dtype=np.float32, copy=True).reshape(-1)
+        data.flags.writeable = False  # the digest must stay true to the data
+        object.__setattr__(self, "data", data)
+        object.__setattr__(self, "tensors", _specs(self.tensors))
+        object.__setattr__(self, "signature", bytes(self.signature))
+        for key, value, top in (("round", self.round, _U32),
+                                ("sample_count", self.sample_count, _U64)):
+            if not isinstance(value, int | np.integer) or not 0 <= value < top:
+                raise WeightsError(f"{key}: {value!r}: expected an integer in [0, {top})")
+            object.__setattr__(self, key, int(value))
+        if any(not 0 <= d < _U32 for t in self.tensors for d in t.shape):
+            raise WeightsError(f"tensors: a dimension is outside uint32: {self.tensors!r}")
+
+    # Building ---------------------------------------------------------------------
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray], *, sender: str, round: int,
+                    sample_count: int, architecture_id: str) -> ModelWeights:
+        """Weights from named arrays (flattened row-major, in the mapping's order), with
+        their digest filled in; unsigned."""
+        parts = [np.asarray(v, np.float32) for v in arrays.values()]
+        data = np.concatenate([p.reshape(-1) for p in parts]) if parts else np.zeros(0)
+        msg = cls(sender, round, sample_count, architecture_id,
+                  [(k, p.shape) for k, p in zip(arrays, parts)], data)
+        return msg.sealed()
+
+    def sealed(self) -> ModelWeights:
+        """A copy with ``digest`` computed from the fields (signature cleared)."""
+        return dataclasses.replace(self, digest=self.compute_digest(), key_id="", signature=b"")
+
+    def signed(self, key: SigningKey) -> ModelWeights:
+        """A copy with the digest computed and signed by ``key``."""
+        digest = self.compute_digest()
+        return dataclasses.replace(self, digest=digest, key_id=key.key_id,
+                                   signature=key.sign(digest))
+
+    # Reading ----------------------------------------------------------------------
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The named tensors (copies); WeightsError if tensor sizes and data disagree."""
+        need = sum(t.size for t in self.tensors)
+        if need != self.data.size:
+            raise WeightsError(f"tensors need {need} floats, data has {self.data.size}")
+        out, at = {}, 0
+        for t in self.tensors:
+            if t.name in out:
+                raise WeightsError(f"tensor {t.name!r} appears twice")
+            out[t.name] = self.data[at:at + t.size].reshape(t.shape).copy()
+            at += t.size
+        return out
+
+    def compute_digest(self) -> str:
+        """sha256 hex of the fields, encoded as in the module docstring."""
+        h = hashlib.sha256(DIGEST_DOMAIN)
+        h.update(_str(self.sender) + struct.pack("<IQ", self.round, self.sample_count))
+        h.update(_str(self.architecture_id) + struct.pack("<I", len(self.tensors)))
+        for t in self.tensors:
+            h.update(_str(t.name) + struct.pack(f"<I{len(t.shape)}I", len(t.shape), *t.shape))
+        h.update(struct.pack("<Q", self.data.size))
+        h.update(self.data.astype("<f4", copy=False).tobytes())
+        return h.hexdigest()
+
+    def nbytes(self) -> int:
+        """About the serialized size: data, strings, tensor specs, signature, integers."""
+        strings = (self.sender, self.architecture_id, self.digest, self.key_id)
+        specs = sum(8 + len(t.name.encode()) + 4 * len(t.shape) for t in self.tensors)
+        return (4 * self.data.size + sum(4 + len(s.encode()) for s in strings) + specs
+                + 4 + len(self.signature) + 32)
+
+
+def _str(s: str) -> bytes:
+    b = s.encode("utf-8", "surrogatepass")
+    return struct.pack("<I", len(b)) + b
+
+
+# The PPO agent ----------------------------------------------------------------------
+def agent_weights(agent) -> dict[str, np.ndarray]:
+    """The policy and value parameters of a ``wms_scheduler.ppo.PPO`` agent as float32
+    arrays (copies), named ``policy.<i>.weight`` etc., in the networks' order."""
+    net = agent.net
+    named = [*net.policy.named_parameters(prefix="policy"),
+             *net.value.named_parameters(prefix="value")]
+    return {name: p.detach().cpu().numpy().astype(np.float32, copy=True) for name, p in named}
+
+
+def load_weights(agent, weights: Mapping[str, np.ndarray]) -> None:
+    """Copy named arrays into the agent's policy and value parameters, in place.
+
+    In place keeps the parameter objects, so the agent's optimizer goes on with its own
+    moments (DESIGN: they stay local). WeightsError, before anything is copied, when the
+    names or shapes differ or a value is not finite.
+    """
+    import torch
+
+    net = agent.net
+    params = dict([*net.policy.named_parameters(prefix="policy"),
+                   *net.value.named_parameters(prefix="value")])
+    missing, extra = sorted(set(params) - set(weights)), sorted(set(weights) - set(params))
+    if missing or extra:
+        raise WeightsError(f"weights do not fit the agent: missing {missing}, unexpected {extra}")
+    arrays = {}
+    for name, p in params.items():
+        a = np.asarray(weights[name], dtype=np.float32)
+        if a.shape != tuple(p.shape):
+            raise WeightsError(f"tensor {name!r}: shape {a.shape}, agent has {tuple(p.shape)}")
+        if not np.isfinite(a).all():
+            raise WeightsError(f"tensor {name!r}: not finite")
+        arrays[name] = a
+    with torch.no_grad():
+        for name, p in params.items():
+            p.copy_(torch.from_numpy(arrays[name]).to(p.dtype))
