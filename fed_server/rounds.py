@@ -157,9 +157,10 @@ class FedServerCore:
                  allow_list: Mapping[str, VerifyKey] | None = None,
                  server_key: SigningKey | None = None):
         self.config = config or FedConfig()
-        self.warehouses = tuple(sorted({int(m) for m in warehouse_ids}))
-        if not self.warehouses or self.warehouses[0] < 0:
-            raise ValueError(f"warehouse ids {list(warehouse_ids)}: need at least one, all >= 0")
+        ids = list(warehouse_ids)
+        self.warehouses = tuple(sorted({int(m) for m in ids}))
+        if not self.warehouses or self.warehouses[0] < 0 or len(ids) != len(self.warehouses):
+            raise ValueError(f"warehouse ids {ids}: need at least one, all >= 0, no repeats")
         if self.config.m_bar > len(self.warehouses):
             raise ValueError(f"fed.m_bar: {self.config.m_bar} > {len(self.warehouses)} "
                              "warehouses")

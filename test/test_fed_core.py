@@ -467,3 +467,9 @@ def test_model_weights_round_trip_and_bad_fields():
         dataclasses.replace(msg, round=-1)
     with pytest.raises(WeightsError, match="sample_count"):
         dataclasses.replace(msg, sample_count=2**64)
+
+
+@pytest.mark.parametrize("ids", [[], [1, 1, 2], [-1, 2]])
+def test_bad_warehouse_ids_are_refused(ids):
+    with pytest.raises(ValueError, match="warehouse ids"):
+        FedServerCore(ids, ARCH, FedConfig(m_bar=1))
