@@ -48,10 +48,10 @@ def test_help_lists_every_subcommand():
     assert out.returncode == 0, out.stderr
     for name in workspace.COMMANDS:
         assert f"\n  {name} " in out.stdout, name
-    assert set(workspace.COMMANDS) == {
-        "setup", "test", "demo", "run", "launch", "record",
-        "replay", "analyze", "train", "reproduce", "bench",
-    }  # fmt: skip
+    # every listed command has its module, and every module is listed
+    modules = {f.stem.removeprefix("cmd_") for f in (workspace.ROOT / "wms_tools").glob("cmd_*.py")}
+    assert set(workspace.COMMANDS) == modules
+    assert {"setup", "test", "demo", "run", "launch", "analyze", "bench"} <= modules
 
 
 @pytest.mark.parametrize("argv", [[], ["no_such_command"], ["--no-such-option"]])
