@@ -1,0 +1,69 @@
+"""Federation core types <-> wms_msgs messages (FedRound, ModelWeights). Nothing else.
+
+The weight data (about 10^5 float32) crosses as raw bytes: ``array.array`` from the numpy
+buffer one way, ``np.frombuffer`` over the message's array the other, never a Python loop
+(the generated setters check a list element by element, which takes tens of ms).
+"""
+
+from __future__ import annotations
+
+import array
+
+import numpy as np
+from wms_msgs.msg import FedRound
+from wms_msgs.msg import ModelWeights as ModelWeightsMsg
+from wms_msgs.msg import TensorSpec as TensorSpecMsg
+
+from fed_server.rounds import RoundAnnouncement
+from fed_server.weights import ModelWeights, TensorSpec
+from wms_tools.ros_convert import from_time, to_time
+
+
+def weights_to_msg(w: ModelWeights, stamp_s: float) -> ModelWeightsMsg:
+    """``w`` field by field; ``header.stamp`` = ``stamp_s`` (wall clock, seconds)."""
+    msg = ModelWeightsMsg(sender=w.sender, round=w.round, sample_count=w.sample_count,
+                          architecture_id=w.architecture_id, digest=w.digest, key_id=w.key_id)
+    msg.header.stamp = to_time(stamp_s)
+    msg.tensors = [TensorSpecMsg(name=t.name, shape=array.array("I", t.shape))
+                   for t in w.tensors]
+    # array.array(typecode, bytes) is frombytes: one memcpy; '=f4' is the machine's float
+    msg.data = array.array("f", w.data.astype("=f4", copy=False).tobytes())
+    msg.signature = array.array("B", w.signature)
+    return msg
+
+
+def msg_to_weights(msg: ModelWeightsMsg, max_bytes: int) -> ModelWeights:
+    """The message as core ModelWeights (its digest and signature as received, unchecked:
+    :mod:`fed_server.validation` checks them).
+
+    ``max_bytes`` is the receiver's effective limit (pass
+    ``fed_server.validation.default_max_bytes(architecture)`` when the configured one is 0):
+    ValueError "oversized: ..." when the data alone exceeds it, raised before the data is
+    copied, since ModelWeights copies on construction. ValueError (WeightsError) as well
+    for fields the core refuses to hold.
+    """
+    if len(msg.data) * 4 > max_bytes:
+        raise ValueError(f"oversized: {len(msg.data)} floats ({len(msg.data) * 4} bytes) "
+                         f"from {msg.sender[:100]!r}, limit {max_bytes}")
+    return ModelWeights(
+        sender=msg.sender, round=msg.round, sample_count=msg.sample_count,
+        architecture_id=msg.architecture_id,
+        tensors=tuple(TensorSpec(t.name, tuple(t.shape)) for t in msg.tensors),
+        data=np.frombuffer(msg.data, dtype=np.float32),  # a view; ModelWeights copies it
+        digest=msg.digest, key_id=msg.key_id, signature=bytes(msg.signature))
+
+
+def round_to_msg(a: RoundAnnouncement, stamp_s: float) -> FedRound:
+    """The announcement; ``deadline`` (wall clock, s) as a builtin_interfaces/Time.
+    OverflowError when a warehouse id does not fit uint16."""
+    msg = FedRound(round=a.round, selected=array.array("H", a.selected),
+                   deadline=to_time(a.deadline), local_epochs=a.local_epochs,
+                   aggregation=a.aggregation)
+    msg.header.stamp = to_time(stamp_s)
+    return msg
+
+
+def msg_to_round(msg: FedRound) -> RoundAnnouncement:
+    return RoundAnnouncement(round=msg.round, selected=tuple(int(m) for m in msg.selected),
+                             deadline=from_time(msg.deadline), local_epochs=msg.local_epochs,
+                             aggregation=msg.aggregation)
