@@ -17,6 +17,7 @@ from wms_tools import workspace
 ROOT = workspace.ROOT
 SIMULATORS = ("engine", "simpy", "ciw")
 MODELS = ("route", "exponential")
+TRAINERS = ("ours_batched", "ours_gym", "sb3_maskable", "sb3_ppo")
 
 
 @pytest.fixture(scope="module")
@@ -36,11 +37,14 @@ def _positive(x, what: str) -> None:
 
 
 def test_machine_facts(quick):
-    assert quick["quick"] is True and quick["sections"] == ["engine", "ros", "peers"]
+    assert quick["quick"] is True and quick["sections"] == ["engine", "ros", "peers", "ppo"]
     m = quick["machine"]
     _positive(m["cpu_count"], "cpu_count")
     assert m["python"].count(".") == 2 and m["numpy"]
     assert m["packages"]["ciw"] == "3.2.7" and m["packages"]["simpy"] == "4.1.2"
+    # the bench's installs must never replace the project's torch
+    assert m["packages"]["torch"].split("+")[0] == "2.13.0"
+    assert m["packages"]["stable-baselines3"] == m["packages"]["sb3-contrib"] == "2.9.2"
 
 
 def test_engine_section(quick):
@@ -142,6 +146,79 @@ class _Draw:
 
     def random(self) -> float:
         return self.u
+
+
+def test_ppo_section(quick):
+    p = quick["ppo"]
+    params = p["params"]
+    assert params["warehouse_name"] == "warehouse_1" and params["threads"] == 1
+    assert params["env_steps"] == params["updates"] * params["ppo"]["rollout_steps"] * \
+        params["envs"]
+    assert set(p["runs"]) == set(TRAINERS)
+    for name, r in p["runs"].items():
+        # every trainer learned for exactly the same number of env steps, on 1 thread
+        assert r["env_steps"] == params["env_steps"], name
+        assert r["torch_threads"] == 1
+        for key in ("wall_s", "env_steps_per_s", "cpu_s", "env_steps_per_cpu_s",
+                    "peak_rss_bytes", "rss_before_training_bytes"):
+            _positive(r[key], f"ppo {name} {key}")
+        assert r["peak_rss_bytes"] >= r["rss_before_training_bytes"]
+        split = r["time_split_s"]
+        assert split["env"] > 0 and split["update"] > 0 and split["rollout_other"] >= 0
+        assert split["env"] < r["wall_s"] and split["update"] < r["wall_s"]
+        q = r["eval_mean_queue"]
+        assert q["mean"] >= 0 and math.isfinite(q["ci95_half"])
+        if name != "ours_batched":
+            _positive(r["speedup_of_ours_batched"], f"ppo {name} speedup")
+            _positive(r["cpu_speedup_of_ours_batched"], f"ppo {name} cpu speedup")
+            assert math.isfinite(r["eval_queue_minus_ours"]["mean"])
+    assert set(p["reference_policies"]) == {"fcfs_fastest", "random"}
+    t = p["target"]
+    assert t["peer"] == "sb3_maskable" and t["speedup_wanted"] == 3.0
+    assert isinstance(t["speedup_met"], bool) and isinstance(t["same_learning_result"], bool)
+    assert t["speedup_met"] == (t["speedup"] >= 3.0)
+
+
+def test_sb3_gets_our_network_and_objective():
+    """The SB3 peers are built with our Table I network: the same parameter shapes, layer
+    by layer, and the hyperparameters mapped so that the loss is the same."""
+    from wms_tools.cmd_bench import ensure_requirements
+
+    ensure_requirements()  # SB3 comes with the bench, not with requirements.txt
+    import torch
+    from sb3_contrib import MaskablePPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from wms_scheduler.env import WarehouseEnv
+    from wms_scheduler.ppo import PPO
+    from wms_tools.bench_ppo import ppo_config, sb3_kwargs, sb3_normalizer
+
+    cfg = load_preset("paper")[0]
+    c = ppo_config(0)
+    kw = sb3_kwargs(c)
+    venv = sb3_normalizer(DummyVecEnv([lambda: WarehouseEnv(cfg)] * 2), c)
+    model = MaskablePPO("MlpPolicy", venv, **kw)
+    ours = PPO(6 + cfg.n_robots, [3] * cfg.n_robots, c)
+    pol = model.policy
+    assert pol.activation_fn is torch.nn.Tanh and pol.ortho_init
+    assert _shapes(pol.mlp_extractor.policy_net, pol.action_net) == _shapes(ours.net.policy)
+    assert _shapes(pol.mlp_extractor.value_net, pol.value_net) == _shapes(ours.net.value)
+    assert sum(p.numel() for p in pol.parameters()) == \
+        sum(p.numel() for p in ours.net.parameters())
+    assert model.n_steps == c.rollout_steps and model.batch_size == c.minibatch_size
+    assert model.n_epochs == c.update_epochs and model.gamma == c.gamma
+    assert model.clip_range(1.0) == c.clip_coef and model.ent_coef == c.ent_coef
+    # SB3's value loss is mse, ours 0.5 x mse: the same loss at half the coefficient
+    assert model.vf_coef == c.vf_coef / 2
+    assert pol.optimizer.defaults["eps"] == ours.optimizer.defaults["eps"]
+    assert pol.optimizer.defaults["lr"] == c.learning_rate
+    # observations and rewards normalised as ours are: obs clipped at 10, rewards unclipped
+    assert (venv.norm_obs, venv.norm_reward) == (c.norm_obs, c.norm_reward)
+    assert venv.clip_obs == 10.0 and venv.clip_reward == float("inf") and venv.gamma == c.gamma
+
+
+def _shapes(*modules) -> list[tuple[int, ...]]:
+    return [tuple(p.shape) for m in modules for p in m.parameters()]
 
 
 def test_bad_usage_exits_2():

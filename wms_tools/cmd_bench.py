@@ -21,6 +21,12 @@ peers   One warehouse (config/paper_heavy.yaml warehouse 1, rho ~ 0.875) as an M
         wms_tools/bench_peers.py for how each models it and how the queue is measured.
         Two comparisons: service from position-dependent routes ("route", the engine's
         model) and exponential service ("exponential", with the exact CTMC value).
+ppo     PPO training on config/paper.yaml warehouse 1: our PPO (on the batched engine, and
+        on the Gymnasium env) beside stable-baselines3's PPO and sb3-contrib's MaskablePPO
+        on the same Gymnasium env, same network and hyperparameters, each trainer in its
+        own process: env-steps/s, the time split (env / rest of rollout / updates), peak
+        RSS, and the trained policies' mean queue on the same evaluation seeds; the
+        verdict on the 3x target against MaskablePPO. See wms_tools/bench_ppo.py.
 
 Timings depend on the machine and its load: the JSON carries the machine's facts and
 every measurement's parameters, and nothing here asserts a time.
@@ -47,7 +53,7 @@ from pathlib import Path
 
 from wms_tools import workspace
 
-SECTIONS = ("engine", "ros", "peers")
+SECTIONS = ("engine", "ros", "peers", "ppo")
 REQUIREMENTS = workspace.ROOT / "requirements-bench.txt"
 
 # sizes: (full, quick)
@@ -58,6 +64,11 @@ SIZES = {
     "peer_tasks": (200_000, 20_000),
     "peer_replications": (128, 128),
     "n1_slots": (3000, 300),
+    # ppo: env steps = updates x 256 x envs (40960 full, 1024 quick)
+    "ppo_envs": (8, 4),
+    "ppo_updates": (20, 1),
+    "ppo_eval_warehouses": (32, 8),
+    "ppo_eval_slots": (720, 360),
 }
 
 
@@ -90,8 +101,10 @@ def ensure_requirements() -> None:
     if not unmet:
         return
     print(f"wms bench: installing {', '.join(unmet)} (requirements-bench.txt)", file=sys.stderr)
+    # -c requirements.txt: the project's pins (torch 2.13.0, a local CPU build) constrain
+    # the resolver, so a peer can never pull in another torch or numpy
     cmd = [sys.executable, "-m", "pip", "install", "--no-input", "--progress-bar=off",
-           "-r", str(REQUIREMENTS)]
+           "-r", str(REQUIREMENTS), "-c", str(workspace.ROOT / "requirements.txt")]
     # pip's output goes to stderr: stdout is the JSON
     rc = subprocess.run(cmd, stdout=sys.stderr, stderr=sys.stderr, cwd=workspace.ROOT).returncode
     if rc != 0:
@@ -115,7 +128,8 @@ def machine() -> dict:
     except OSError:
         pass
     versions = {}
-    for name in ("numpy", "scipy", "simpy", "ciw", "ros-jazzy-rclpy"):
+    for name in ("numpy", "scipy", "simpy", "ciw", "ros-jazzy-rclpy", "torch", "gymnasium",
+                 "stable-baselines3", "sb3-contrib"):
         try:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
@@ -305,6 +319,19 @@ def bench_peers(quick: bool, seed: int, tasks: int | None, replications: int | N
     return out
 
 
+# PPO ---------------------------------------------------------------------------------
+def bench_ppo(quick: bool, seed: int, updates: int | None, envs: int | None) -> dict:
+    from wms_tools import bench_ppo as bp
+
+    pick = 1 if quick else 0
+    spec = bp.RunSpec(trainer="", envs=envs or SIZES["ppo_envs"][pick],
+                      updates=updates or SIZES["ppo_updates"][pick], seed=seed,
+                      eval_warehouses=SIZES["ppo_eval_warehouses"][pick],
+                      eval_slots=SIZES["ppo_eval_slots"][pick])
+    return bp.compare(spec, log=lambda msg: print(f"wms bench: {msg}", file=sys.stderr,
+                                                   flush=True))
+
+
 # Command -----------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -312,7 +339,9 @@ def parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Sections: engine (runner slots/s at N = 1 and 1024, memory), ros (lockstep\n"
                "slots/s of one sim + one WMS), peers (the same M/G/K warehouse in our engine,\n"
-               "SimPy and Ciw: wall times, mean queues with 95% CIs, agreement). JSON on\n"
+               "SimPy and Ciw: wall times, mean queues with 95% CIs, agreement), ppo (our PPO\n"
+               "vs stable-baselines3 and MaskablePPO: env-steps/s, peak RSS, learned mean\n"
+               "queue). JSON on\n"
                "stdout; progress on stderr. Installs requirements-bench.txt on first use.")
     p.add_argument("--quick", action="store_true", help="small sizes (about 30 s)")
     p.add_argument("--only", action="append", choices=SECTIONS,
@@ -324,13 +353,17 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--replications", type=int, help="peers: independent replications "
                    "(default 128)")
     p.add_argument("--ros-slots", type=int, help="ros: lockstep slots (default 5000, quick 500)")
+    p.add_argument("--ppo-updates", type=int, help="ppo: PPO updates per trainer, of 256 "
+                   "steps x envs each (default 20, quick 1)")
+    p.add_argument("--ppo-envs", type=int, help="ppo: parallel environments of every trainer "
+                   "(default 8, quick 4)")
     p.add_argument("--domain-id", type=int, help="ros: ROS_DOMAIN_ID of the bench's graph "
                    "(default 30 + pid %% 60)")
     return p
 
 
 def _check(args) -> str | None:
-    for name in ("tasks", "replications", "ros_slots"):
+    for name in ("tasks", "replications", "ros_slots", "ppo_updates", "ppo_envs"):
         v = getattr(args, name)
         if v is not None and v < 1:
             return f"--{name.replace('_', '-')}: {v}: must be >= 1"
@@ -360,7 +393,7 @@ def main(argv: list[str]) -> int:
         return 2
     sections = list(dict.fromkeys(args.only or SECTIONS))
     try:
-        if "peers" in sections:
+        if "peers" in sections or "ppo" in sections:
             ensure_requirements()
         result = {"bench": "fed_wms", "schema": 1, "quick": args.quick, "sections": sections,
                   "argv": argv, "machine": machine()}
@@ -374,6 +407,8 @@ def main(argv: list[str]) -> int:
             result["ros"] = bench_ros(args.quick, domain, args.ros_slots)
         if "peers" in sections:
             result["peers"] = bench_peers(args.quick, args.seed, args.tasks, args.replications)
+        if "ppo" in sections:
+            result["ppo"] = bench_ppo(args.quick, args.seed, args.ppo_updates, args.ppo_envs)
         result["bench_wall_s"] = time.perf_counter() - start
     except (RuntimeError, OSError, subprocess.SubprocessError) as e:
         print(f"wms bench: {e}", file=sys.stderr)
