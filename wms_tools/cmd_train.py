@@ -1,6 +1,10 @@
 """./wms train: train the warehouses' PPO agents in-process.
 
 --mode dl: each warehouse trains its own agent (the paper's "DL" baseline).
+--mode fl: federated (paper Alg. 2) with the fed_server's core: every round each
+warehouse trains --local-epochs PPO updates, --m-bar selected ones send their weights,
+the server aggregates (--aggregation) and the selected load the global model. In <out>/
+also fed_rounds.csv (one row per round) and fed_server.pt (the server's checkpoint).
 Per warehouse, in <out>/warehouse_<m>/: log.csv (one row per episode: reward, mean queue,
 steps), checkpoint.pt (agent, optimizer, normaliser, RNG and environment state: resume
 with --resume), and in <out>/: training.png (reward and queue against episodes) and
@@ -11,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import sys
 import time
@@ -19,7 +24,10 @@ from pathlib import Path
 import torch
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from fed_server.aggregation import RULES
+from fed_server.rounds import FedConfig
 from sim_warehouse.config import ConfigError, load_preset
+from wms_scheduler.federated import FederatedTrainer
 from wms_scheduler.observation import OBSERVATIONS
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
@@ -32,8 +40,17 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="wms train", description=workspace.COMMANDS["train"],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__)
-    p.add_argument("--mode", choices=["dl"], default="dl",
-                   help="dl: independent agents (federated fl comes with the fed_server)")
+    p.add_argument("--mode", choices=["dl", "fl"], default="dl",
+                   help="dl: independent agents; fl: federated averaging")
+    p.add_argument("--m-bar", type=int, default=FedConfig.m_bar,
+                   help=f"fl: warehouses selected per round (default {FedConfig.m_bar})")
+    p.add_argument("--local-epochs", type=int, default=FedConfig.local_epochs,
+                   help="fl: Omega, PPO updates per warehouse per round "
+                        f"(default {FedConfig.local_epochs})")
+    p.add_argument("--aggregation", choices=RULES, default=FedConfig.aggregation,
+                   help=f"fl: aggregation rule (default {FedConfig.aggregation})")
+    p.add_argument("--trim", type=float, default=FedConfig.trim,
+                   help=f"fl: trimmed_mean's cut per end (default {FedConfig.trim})")
     p.add_argument("--backend", choices=["inproc"], default="inproc",
                    help="inproc: the batched engine in this process")
     p.add_argument("--preset", default="paper")
@@ -74,6 +91,8 @@ def main(argv: list[str]) -> int:
         ppo = ppo_config(args)
         reward_cfg = RewardConfig(args.reward)
         train_seed(args.seed, 0)   # in range, or the one-line error below
+        fed = FedConfig(m_bar=args.m_bar, local_epochs=args.local_epochs,
+                        aggregation=args.aggregation, trim=args.trim, seed=args.seed)
         for key in ("episodes", "envs", "threads"):
             if getattr(args, key) < 1:
                 raise ConfigError(f"--{key}: {getattr(args, key)}: must be >= 1")
@@ -91,6 +110,17 @@ def main(argv: list[str]) -> int:
         else:
             learners.append(WarehouseLearner.create(cfg, args.envs, args.seed, ppo,
                                                     args.observation, reward_cfg))
+    trainer = None
+    if args.mode == "fl":
+        try:
+            trainer = FederatedTrainer(learners, fed, init_seed=args.seed)
+        except ValueError as e:
+            print(f"wms train: {e}", file=sys.stderr)
+            return 2
+        if args.resume and (out / "fed_server.pt").exists():
+            trainer.load_server(out)   # the learners' weights come from their checkpoints
+        elif not args.resume:
+            (out / "fed_rounds.csv").write_text("round,selected,accepted,stragglers,steps\n")
     written = {ln.config.name: len(ln.log) if args.resume else 0 for ln in learners}
     if not args.resume:
         for ln in learners:
@@ -99,30 +129,37 @@ def main(argv: list[str]) -> int:
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                   TextColumn("{task.completed:.0f}/{task.total:.0f} episodes"),
                   TextColumn("{task.fields[status]}"), TimeElapsedColumn()) as bar:
-        task = bar.add_task("train dl", total=args.episodes * len(learners), status="")
+        task = bar.add_task(f"train {args.mode}", total=args.episodes * len(learners),
+                            status="")
         updates = 0
         while any(ln.episodes < args.episodes for ln in learners):
-            for ln in learners:
-                if ln.episodes < args.episodes:
-                    ln.rollout_and_update()
+            if trainer is None:
+                for ln in learners:
+                    if ln.episodes < args.episodes:
+                        ln.rollout_and_update()
+            else:   # rounds keep every warehouse in step, so all train to the last round
+                result = trainer.round()
+                with open(out / "fed_rounds.csv", "a") as f:
+                    f.write(f"{result.round},{_ids(result.selected)},{_ids(result.accepted)},"
+                            f"{_ids(result.stragglers)},{learners[0].agent.steps}\n")
             updates += 1
             for ln in learners:
                 _csv_append(out / ln.config.name / "log.csv", ln.log[written[ln.config.name]:])
                 written[ln.config.name] = len(ln.log)
             if updates % args.checkpoint_every == 0:
-                for ln in learners:
-                    ln.save(out / ln.config.name / "checkpoint.pt")
+                _save(learners, trainer, out)
             rate = (sum(ln.agent.steps for ln in learners) - steps0) / (time.monotonic() - start)
             last = [ln.log[-1] for ln in learners if ln.log]
             status = "  ".join(f"{ln.config.name[-1]}: r {e.reward:.0f} q {e.mean_queue:.2f}"
                                for ln, e in zip(learners, last))
             bar.update(task, completed=sum(min(ln.episodes, args.episodes) for ln in learners),
                        status=f"{status}  {rate:,.0f} steps/s")
-    for ln in learners:
-        ln.save(out / ln.config.name / "checkpoint.pt")
+    _save(learners, trainer, out)
     summary = {"mode": args.mode, "preset": args.preset, "seed": args.seed, "envs": args.envs,
                "episodes": args.episodes, "wall_s": time.monotonic() - start,
                "ppo": vars(ppo) | {"hidden": list(ppo.hidden)},
+               "fed": dataclasses.asdict(fed) if trainer else None,
+               "fed_status": trainer.core.status() if trainer else None,
                "warehouses": {ln.config.name: {
                    "episodes": ln.episodes, "steps": ln.agent.steps,
                    "last10_mean_queue": _tail_mean([e.mean_queue for e in ln.log]),
@@ -131,9 +168,22 @@ def main(argv: list[str]) -> int:
                    for ln in learners}}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plots.training_curves({ln.config.name: ln.log for ln in learners}, out / "training.png",
-                          title=f"DL training, preset {args.preset}, seed {args.seed}")
+                          title=f"{args.mode.upper()} training, preset {args.preset}, "
+                                f"seed {args.seed}")
     print(f"wms train: {out}/summary.json, training.png, warehouse_<m>/log.csv, checkpoint.pt")
     return 0
+
+
+def _ids(ids) -> str:
+    return " ".join(map(str, ids))
+
+
+def _save(learners, trainer, out: Path) -> None:
+    if trainer is not None:
+        trainer.save(out)
+    else:
+        for ln in learners:
+            ln.save(out / ln.config.name / "checkpoint.pt")
 
 
 def _tail_mean(x: list[float], n: int = 10) -> float | None:
