@@ -197,14 +197,15 @@ class PolicySource(NamedTuple):
     trained_on: str | None    # the checkpoint's warehouse (WarehouseConfig.name)
 
 
-def resolve_policies(spec: str, configs: Sequence[WarehouseConfig], seed: int = 0
-                     ) -> tuple[list[Policy], list[PolicySource]]:
+def resolve_policies(spec: str, configs: Sequence[WarehouseConfig], seed: int = 0,
+                     sample: bool = False) -> tuple[list[Policy], list[PolicySource]]:
     """A policy for every configuration from one name:
 
     * a heuristic of :data:`~wms_scheduler.policies.HEURISTICS` (random ones seeded from
       `seed`, above the training seeds);
     * a checkpoint file (``checkpoint.pt`` of ``./wms train``): its agent, acting
-      deterministically (the most probable action), for every configuration;
+      deterministically (each robot's most probable action) or, with `sample`, drawing
+      from the policy (the stochastic policy PPO trains), for every configuration;
     * a run directory of ``./wms train``: each warehouse its own
       ``<dir>/warehouse_<m>/checkpoint.pt``.
     A checkpoint must fit the warehouse's fleet size (the observation and the action have
@@ -243,7 +244,8 @@ def resolve_policies(spec: str, configs: Sequence[WarehouseConfig], seed: int = 
                 f"{len(agent.nvec)} robots (observation {observation!r}, {agent.obs_dim} "
                 f"inputs); {cfg.name} has {cfg.n_robots} robots ({need} inputs)")
         if (f, cfg.layout) not in made:
-            made[f, cfg.layout] = agent_policy(agent, observation, cfg.layout)
+            made[f, cfg.layout] = agent_policy(agent, observation, cfg.layout,
+                                               deterministic=not sample)
         pols.append(made[f, cfg.layout])
         sources.append(PolicySource("checkpoint", str(f), trained_on))
     return pols, sources

@@ -81,6 +81,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="override every warehouse's lambda_I,lambda_O [tasks/min]")
     p.add_argument("--episodes", type=int, default=30, help="episodes per warehouse (default 30)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
+    p.add_argument("--sample", action="store_true",
+                   help="a checkpoint's agent samples its actions (the stochastic policy PPO "
+                        "trains) instead of taking each robot's most probable one")
     p.add_argument("--warmup", type=int, default=0, metavar="SLOTS",
                    help="slots at the start of each episode left out of the statistics")
     p.add_argument("--reward", choices=REWARD_KINDS, default="paper",
@@ -123,7 +126,7 @@ def prepare(args):
             raise ConfigError(f"--warmup: {args.warmup}: must be in [0, episode_slots = "
                               f"{cfg.episode_slots})")
     reward_cfg = RewardConfig(args.reward)
-    policies, sources = resolve_policies(args.policy, cfgs, args.seed)
+    policies, sources = resolve_policies(args.policy, cfgs, args.seed, args.sample)
     return rates, cfgs, policies, sources, reward_cfg
 
 
@@ -153,7 +156,8 @@ def run(args, prepared) -> dict:
         # only the route model's instability matters to a run (analyze also notes eq 6's)
         entry["warnings"] = [m for m in theory["warnings"] if m.startswith("unstable:")]
         out.append(entry)
-    return {"policy": args.policy, "preset": str(args.preset), "warehouse": args.warehouse,
+    return {"policy": args.policy, "sample": args.sample, "preset": str(args.preset),
+            "warehouse": args.warehouse,
             "rates_override": list(rates) if rates is not None else None,
             "episodes": args.episodes, "seed": args.seed, "warmup_slots": args.warmup,
             "confidence": 0.95, "reward": vars(reward_cfg), "warehouses": out}
