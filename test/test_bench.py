@@ -175,8 +175,18 @@ def test_ppo_section(quick):
     assert set(p["reference_policies"]) == {"fcfs_fastest", "random"}
     t = p["target"]
     assert t["peer"] == "sb3_maskable" and t["speedup_wanted"] == 3.0
-    assert isinstance(t["speedup_met"], bool) and isinstance(t["same_learning_result"], bool)
     assert t["speedup_met"] == (t["speedup"] >= 3.0)
+    assert t["learning"] in ("same", "ours_better", "ours_worse", "unknown")
+    assert t["met"] == (t["speedup_met"] and t["learning"] in ("same", "ours_better"))
+
+
+def test_learning_verdict():
+    from wms_tools.bench_ppo import learning_verdict
+
+    assert learning_verdict({"mean": 0.05, "ci95_half": 0.1}) == "same"
+    assert learning_verdict({"mean": 0.2, "ci95_half": 0.1}) == "ours_better"  # peer queues more
+    assert learning_verdict({"mean": -0.2, "ci95_half": 0.1}) == "ours_worse"
+    assert learning_verdict({"mean": -0.2, "ci95_half": float("nan")}) == "unknown"
 
 
 def test_sb3_gets_our_network_and_objective():

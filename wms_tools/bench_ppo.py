@@ -363,6 +363,17 @@ def reference_policies(spec: RunSpec) -> dict:
     return out
 
 
+def learning_verdict(diff: dict) -> str:
+    """'same', 'ours_better', 'ours_worse' or 'unknown' from the paired (peer - ours) queue
+    difference {"mean", "ci95_half"}: a lower queue is better."""
+    m, half = diff["mean"], diff["ci95_half"]
+    if half is None or not np.isfinite(half):
+        return "unknown"
+    if abs(m) <= half:
+        return "same"
+    return "ours_better" if m > 0 else "ours_worse"
+
+
 def compare(base: RunSpec, trainers: tuple[str, ...] = TRAINERS, log=None) -> dict:
     """Every trainer on the same spec, one after another; speeds, memory, queues, verdict."""
     from sim_warehouse.config import load_preset
@@ -420,16 +431,17 @@ def compare(base: RunSpec, trainers: tuple[str, ...] = TRAINERS, log=None) -> di
     }
     peer = runs.get(LIKE_FOR_LIKE)
     if ref is not None and peer is not None:
-        d = peer["eval_queue_minus_ours"]
-        same = d["ci95_half"] is not None and abs(d["mean"]) <= d["ci95_half"]
+        learning = learning_verdict(peer["eval_queue_minus_ours"])
         out["target"] = {
             "speedup_wanted": TARGET_SPEEDUP, "peer": LIKE_FOR_LIKE,
             "speedup": peer["speedup_of_ours_batched"],
             "speedup_met": peer["speedup_of_ours_batched"] >= TARGET_SPEEDUP,
             "cpu_speedup": peer["cpu_speedup_of_ours_batched"],
-            "same_learning_result": bool(same),
-            "same_learning_result_rule": "the paired 95% CI of the queue difference to the "
-                                         "peer contains 0",
+            "learning": learning,
+            "learning_rule": "paired 95% CI of (peer - ours) mean queue: 'same' if it "
+                             "contains 0, 'ours_better' if above 0, 'ours_worse' if below",
+            "met": peer["speedup_of_ours_batched"] >= TARGET_SPEEDUP
+                   and learning in ("same", "ours_better"),
         }
     return out
 
