@@ -1,0 +1,221 @@
+"""fed_server node: the federated server of paper Alg. 2 on ROS 2.
+
+A timer drives :class:`fed_server.rounds.FedServerCore` on wall-clock time: it announces
+round n on `/fed/round` (FedRound, latched), takes the selected warehouses' updates from
+`/fed/local_weights` (ModelWeights), and when every selected warehouse answered or the
+deadline passed, publishes the aggregate on `/fed/global_weights` (latched, signed),
+checkpoints, and announces round n + 1 once the readers of the global have acknowledged
+it (at most ACK_WAIT_S), so a WMS holds the new model before it hears of the next round.
+`/fed/status` (std_msgs/String, latched) carries ``core.status()`` as JSON after every
+announcement, update and round.
+
+The initial model (version 0) is a fresh ``PPO(observation_size(observation, n_robots),
+[3] * n_robots, PPOConfig(seed=init_seed))``, so every WMS starts from the same weights.
+With `checkpoint` set the server resumes from it (same round, same selection, the global
+it held) and saves it at every round boundary; `rounds` > 0 exits 0 after that many
+rounds. `keys_dir` holds `fed_server.key` and `allowed_keys` (`./wms keys`); empty runs
+unsigned (digest checks only).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import rclpy
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.task import Future
+from std_msgs.msg import String
+from wms_msgs.msg import FedRound, ModelWeights
+
+from fed_server.rounds import FedConfig, FedServerCore, RoundResult
+from fed_server.signing import ALLOW_LIST_FILE, KeyFileError, load_allow_list, load_key
+from fed_server.validation import default_max_bytes
+from fed_server.weights import SERVER_SENDER, Architecture, agent_weights, warehouse_sender
+from sim_warehouse.config import ConfigError, _typed
+from wms_scheduler.observation import observation_size
+from wms_scheduler.view import N_ACTIONS
+from wms_tools import qos, ros_params
+from wms_tools.logging_once import OnceLogger
+from wms_tools.ros_fed import msg_to_weights, round_to_msg, weights_to_msg
+
+FED_DEFAULTS = {f"fed.{k}": f.default for k, f in FedConfig.__dataclass_fields__.items()}
+NODE_DEFAULTS = {"warehouses": [1, 2, 3], "rounds": 0, "checkpoint": "", "keys_dir": "",
+                 "n_robots": 10, "observation": "paper", "init_seed": 0}
+TICK_S = 0.05
+ACK_WAIT_S = 1.0
+"""longest wait for the global's readers to acknowledge it before the next announcement
+(a reader that died stays matched, and never acknowledges, until its DDS lease ends)"""
+EXIT_GRACE_S = 5.0
+"""after the last round, longest wait for the readers to acknowledge the last global"""
+
+
+def make_core(p: dict) -> FedServerCore:
+    """The core from the node's parameters (flat names); ConfigError naming a bad value."""
+    p = {k: _typed(p, k, d) for k, d in {**FED_DEFAULTS, **NODE_DEFAULTS}.items()
+         if not isinstance(d, list)} | {"warehouses": p["warehouses"]}
+    ids = p["warehouses"]
+    if not all(isinstance(m, int) and not isinstance(m, bool) and 0 <= m < 2**16 for m in ids):
+        raise ConfigError(f"warehouses: {ids!r}: expected ids in [0, 65535] (FedRound uint16)")
+    for key in ("rounds", "n_robots", "init_seed"):
+        if p[key] < (1 if key == "n_robots" else 0):
+            raise ConfigError(f"{key}: {p[key]!r}: out of range")
+    try:
+        config = FedConfig(**{k[len("fed."):]: p[k] for k in FED_DEFAULTS})
+    except ValueError as e:  # aggregation.check_rule names the field without "fed."
+        raise ConfigError(str(e) if str(e).startswith("fed.") else f"fed.{e}") from None
+    allow_list = server_key = None
+    if p["keys_dir"]:
+        keys = Path(p["keys_dir"])
+        try:
+            server_key = load_key(keys / f"{SERVER_SENDER}.key", SERVER_SENDER)
+            allow_list = load_allow_list(keys / ALLOW_LIST_FILE)
+        except KeyFileError as e:
+            raise ConfigError(f"keys_dir: {e}") from None
+    try:
+        obs_dim = observation_size(p["observation"], p["n_robots"])
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    # torch takes seconds to import: only once the cheap checks have passed
+    import torch
+
+    from wms_scheduler.ppo import PPO, PPOConfig
+
+    torch.set_num_threads(1)  # only builds the initial model; the cores are shared
+    agent = PPO(obs_dim, [N_ACTIONS] * p["n_robots"], PPOConfig(seed=p["init_seed"]))
+    try:
+        core = FedServerCore(list(ids), Architecture.of_agent(agent), config,
+                             initial_weights=agent_weights(agent), allow_list=allow_list,
+                             server_key=server_key)
+    except ValueError as e:
+        raise ConfigError(str(e) if str(e).startswith("fed.") else f"warehouses: {e}") from None
+    if p["checkpoint"] and Path(p["checkpoint"]).exists():
+        try:
+            core.load(p["checkpoint"])
+        except ValueError as e:
+            raise ConfigError(f"checkpoint: {e}") from None
+    return core
+
+
+class FedServer(Node):
+    def __init__(self):
+        super().__init__("fed_server")
+        self.opts = ros_params.declare(self, {**FED_DEFAULTS, **NODE_DEFAULTS})
+        self.opts["warehouses"] = list(self.opts["warehouses"])
+        self.core = make_core(self.opts)
+        self.max_bytes = self.core.config.max_bytes or default_max_bytes(self.core.architecture)
+        self.refused_unread = 0  # oversized before conversion: the core never saw them
+        self.log = OnceLogger(self.get_logger())
+        self.round_pub = self.create_publisher(FedRound, "/fed/round", qos.LATCHED)
+        self.global_pub = self.create_publisher(ModelWeights, "/fed/global_weights", qos.LATCHED)
+        self.status_pub = self.create_publisher(String, "/fed/status", qos.LATCHED)
+        self.create_subscription(ModelWeights, "/fed/local_weights", self.on_update,
+                                 qos.FED_UPDATES)
+        self.finished = Future()
+        self.wait_acks_until = time.monotonic() + ACK_WAIT_S
+        self.log_start()
+        self.publish_global()
+        self.create_timer(TICK_S, self.tick)
+
+    def log_start(self) -> None:
+        c, log = self.core, self.get_logger()
+        if c.allow_list is None:
+            log.warning("unsigned mode (keys_dir empty): updates are checked by digest only")
+        else:
+            missing = [m for m in c.warehouses
+                       if warehouse_sender(m) not in c.allow_list.names()]
+            if missing:
+                log.warning(f"warehouses {missing} have no key on the allow-list: "
+                            "their updates will be refused (unknown_key)")
+        log.info(f"warehouses {list(c.warehouses)}, M-bar {c.config.m_bar}, deadline "
+                 f"{c.config.deadline_s} s, {c.config.aggregation}; round {c.round}, global "
+                 f"version {c.global_weights.round}, {c.architecture.size} floats")
+
+    def tick(self) -> None:
+        now, c = time.time(), self.core
+        if c.is_open:
+            if c.ready(now):
+                self.end_round(c.finish_round(now))
+            return
+        acked = self.global_pub.wait_for_all_acked(Duration())  # timeout 0: a poll
+        if not acked and time.monotonic() < self.wait_acks_until:
+            return
+        rounds = self.opts["rounds"]
+        if rounds and c.round >= rounds:
+            if not self.finished.done():
+                self.get_logger().info(f"{rounds} rounds done")
+                self.finished.set_result(True)
+            return
+        self.round_pub.publish(round_to_msg(c.start_round(now), now))
+        self.publish_status()
+
+    def on_update(self, msg: ModelWeights) -> None:
+        try:
+            update = msg_to_weights(msg, self.max_bytes)
+        except ValueError as e:
+            self.refused_unread += 1
+            self.log.warning("oversized", f"update refused: {e}")
+            self.publish_status()
+            return
+        rejection = self.core.receive(update, time.time())
+        if rejection is not None:
+            self.log.warning(rejection.code, f"update from {rejection.sender[:100]!r} for round "
+                             f"{rejection.round} refused: {rejection}")
+        self.publish_status()
+
+    def end_round(self, r: RoundResult) -> None:
+        if r.global_weights is not None:
+            self.publish_global()
+        if self.opts["checkpoint"]:
+            path = Path(self.opts["checkpoint"])
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.core.save(path)
+        codes = dict(Counter(x.code for x in r.rejections))
+        self.get_logger().info(
+            f"round {r.round}: selected {list(r.selected)}, accepted {list(r.accepted)}, "
+            f"stragglers {list(r.stragglers)}, rejections {codes}; global version "
+            f"{self.core.global_weights.round}{' (kept)' if r.kept else ''}")
+        self.publish_status()
+        self.wait_acks_until = time.monotonic() + ACK_WAIT_S
+
+    def publish_global(self) -> None:
+        if self.core.global_weights is not None:
+            self.global_pub.publish(weights_to_msg(self.core.global_weights, time.time()))
+
+    def publish_status(self) -> None:
+        s = self.core.status()
+        s["rejected"]["oversized"] += self.refused_unread
+        s["signed"] = self.core.allow_list is not None
+        self.status_pub.publish(String(data=json.dumps(s)))
+
+    def wait_for_acks(self, timeout_s: float) -> None:
+        """Before exit: let the last global and status reach their readers."""
+        end = time.monotonic() + timeout_s
+        for pub in (self.global_pub, self.status_pub):
+            pub.wait_for_all_acked(Duration(seconds=max(0.0, end - time.monotonic())))
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    code = 0
+    try:
+        node = FedServer()
+        rclpy.spin_until_future_complete(node, node.finished)
+        node.wait_for_acks(EXIT_GRACE_S)
+    except ConfigError as e:
+        print(f"fed_server: {e}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
