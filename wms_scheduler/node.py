@@ -20,11 +20,16 @@ from pathlib import Path
 import rclpy
 import torch
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import (
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
 from rclpy.node import Node
 from wms_msgs.msg import AssignmentArray, QueueState, WarehouseReport
 
 from sim_warehouse.config import ConfigError
+from wms_scheduler.fed_link import FED_DEFAULTS, FedLink
 from wms_scheduler.observation import observation_size
 from wms_scheduler.policies import HEURISTICS, make_policy
 from wms_scheduler.ppo import PPO, PPOConfig
@@ -42,7 +47,7 @@ NODE_DEFAULTS = {"policy": "fcfs_fastest", "policy_seed": -1, "observation": "pa
                  "reward.kind": "paper", "reward.k1": 1.0, "reward.k2": 1.0,
                  "mode": "act", "checkpoint": "", "checkpoint_every": 1, "torch_threads": 1,
                  "wait_for_recorder": False, "startup_timeout_s": 60.0,
-                 **{f"ppo.{k}": v for k, v in PPO_FIELDS.items()}}
+                 **FED_DEFAULTS, **{f"ppo.{k}": v for k, v in PPO_FIELDS.items()}}
 
 
 class WmsScheduler(Node):
@@ -57,12 +62,13 @@ class WmsScheduler(Node):
         except (ValueError, TypeError) as e:
             raise ConfigError(str(e)) from None
         self.learner: OnlineLearner | None = None
+        self.fed: FedLink | None = None
+        self.log = OnceLogger(self.get_logger())
         self.saved_updates = 0
         policy = self.make_policy(p)
         on_reward = self.learner.reward if self.learner else None
         self.scheduler = Scheduler(self.cfg, policy, reward_cfg, on_reward)
         self.matched = False
-        self.log = OnceLogger(self.get_logger())
         self.add_on_set_parameters_callback(self.on_set_parameters)
         self.assign_pub = self.create_publisher(AssignmentArray, "assignments", qos.SLOT_TOPICS)
         self.queue_pub = self.create_publisher(QueueState, "queue", qos.SLOT_TOPICS)
@@ -77,6 +83,8 @@ class WmsScheduler(Node):
     def make_policy(self, p: dict):
         """The start-up policy; ConfigError (exit 2, one line) for a bad name or checkpoint."""
         if p["policy"] != "ppo":
+            if p["fed.enabled"]:
+                raise ConfigError(f"fed.enabled: true needs policy:=ppo, not {p['policy']!r}")
             try:
                 return make_policy(p["policy"], self.cfg.layout, self.seed)
             except ValueError as e:
@@ -86,6 +94,8 @@ class WmsScheduler(Node):
         if not isinstance(p["torch_threads"], int) or p["torch_threads"] < 1:
             raise ConfigError(f"torch_threads: {p['torch_threads']!r}: must be an integer >= 1")
         torch.set_num_threads(p["torch_threads"])
+        if p["fed.enabled"] and p["mode"] != "learn":
+            raise ConfigError("fed.enabled: true needs mode:=learn (a federated WMS trains)")
         path = p["checkpoint"]
         if p["mode"] == "act" or (path and Path(path).exists()):
             try:
@@ -104,6 +114,8 @@ class WmsScheduler(Node):
             agent = PPO(obs_dim, [N_ACTIONS] * self.cfg.n_robots, config)
             observation = p["observation"]
         self.learner = OnlineLearner(agent, observation, self.cfg.layout, self.on_update)
+        if p["fed.enabled"]:
+            self.fed = FedLink(self, agent, self.cfg.warehouse_id, p)
         self.saved_updates = agent.updates
         return self.learner
 
@@ -140,6 +152,8 @@ class WmsScheduler(Node):
             return
         if not self.matched:
             self.wait_for_readers()
+            if self.fed is not None:
+                self.fed.start()
         decision, notes = self.scheduler.decide(ros_convert.msg_to_report(msg))
         for code, text in notes:
             self.log.warning(code, text)
@@ -154,6 +168,8 @@ class WmsScheduler(Node):
         self.get_logger().info(f"update {agent.updates}: {agent.steps} steps, policy loss "
                                f"{u['policy_loss']:.4f}, value loss {u['value_loss']:.4f}, "
                                f"entropy {u['entropy']:.3f}")
+        if self.fed is not None:
+            self.fed.after_update()   # the round's barrier: may load the global model
         path = self.opts["checkpoint"]
         if path and agent.updates - self.saved_updates >= self.opts["checkpoint_every"]:
             save_checkpoint(Path(path), {**self.learner.state_dict(), "config": self.cfg})
@@ -177,7 +193,11 @@ def main(args=None) -> int:
     rclpy.init(args=args)
     code = 0
     try:
-        rclpy.spin(WmsScheduler())
+        node = WmsScheduler()
+        # federated: the round callbacks must run while the report callback waits
+        executor = MultiThreadedExecutor(2) if node.fed else SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
     except ConfigError as e:
         print(f"wms_scheduler: {e}", file=sys.stderr)
         code = 2

@@ -7,9 +7,9 @@ import sys
 from datetime import UTC, datetime
 from pathlib import Path
 
-from sim_warehouse.config import ConfigError
+from sim_warehouse.config import ConfigError, preset_params
 from wms_scheduler.policies import HEURISTICS
-from wms_tools import graph, workspace
+from wms_tools import cmd_keys, graph, workspace
 
 
 def new_run_dir(root: Path = workspace.ROOT / "runs") -> Path:
@@ -40,6 +40,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true",
                    help="a slot every slot_s / speedup wall seconds instead of lockstep")
     p.add_argument("--speedup", type=float, default=1.0, help="realtime speed-up factor")
+    p.add_argument("--mode", choices=graph.MODES, default="heuristic",
+                   help="heuristic: the WMS nodes run --policy; dl: each learns PPO online; "
+                        "fl: they learn and federate through a fed_server node")
+    p.add_argument("--seed", type=int, default=0, help="dl/fl: seeds the agents and rounds")
+    p.add_argument("--rollout-steps", type=int, default=256, help="dl/fl: PPO rollout length")
+    p.add_argument("--local-epochs", type=int, default=1, help="fl: Omega, updates per round")
+    p.add_argument("--m-bar", type=int, default=0,
+                   help="fl: warehouses selected per round (0: all)")
+    p.add_argument("--keys", type=Path,
+                   help="fl: directory of `./wms keys` (default: new keys in <out>/keys)")
     return p
 
 
@@ -54,9 +64,24 @@ def build(args) -> tuple[list[graph.NodeSpec], Path]:
     if not args.speedup > 0:
         raise ConfigError(f"--speedup: {args.speedup}: must be > 0")
     record = None if args.no_record else out / "recording.mcap"
+    learn = None
+    if args.mode != "heuristic":
+        if args.policy:
+            raise ConfigError(f"--policy: {args.policy}: only with --mode heuristic")
+        for key in ("rollout_steps", "local_epochs"):
+            if getattr(args, key) < 1:
+                raise ConfigError(f"--{key.replace('_', '-')}: {getattr(args, key)}: must be >= 1")
+        keys = args.keys
+        if args.mode == "fl" and keys is None:
+            keys = out / "keys"
+            names = ["fed_server", *(f"warehouse_{m}" for m in preset_params(args.graph))]
+            cmd_keys.create(keys, names, force=False)
+            print(f"wms launch: new keys for this run in {keys}", file=sys.stderr)
+        learn = graph.LearnOptions(out, args.seed, args.rollout_steps, args.local_epochs,
+                                   args.m_bar, keys)
     nodes = graph.graph_from_preset(args.graph, slots=args.slots, policy=args.policy,
                                     record=record, lockstep=not args.realtime,
-                                    speedup=args.speedup)
+                                    speedup=args.speedup, mode=args.mode, learn=learn)
     return nodes, out
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import yaml
 
-from sim_warehouse.config import ConfigError, preset_params, preset_path
+from sim_warehouse.config import ConfigError, WarehouseConfig, preset_params, preset_path
 from wms_tools import workspace
 
 PACKAGE = "fed_wms"
@@ -60,23 +60,71 @@ def _param_text(value) -> str:
     return str(value)
 
 
+MODES = ("heuristic", "dl", "fl")
+
+
+@dataclass
+class LearnOptions:
+    """How the WMS nodes learn in --mode dl / fl (the rest are the nodes' defaults)."""
+
+    out: Path                   # checkpoints land in out/warehouse_<m>/ and out/fed_server.pt
+    seed: int = 0
+    rollout_steps: int = 256
+    local_epochs: int = 1       # fl: Omega
+    m_bar: int = 0              # fl: 0 = every warehouse
+    keys_dir: Path | None = None
+
+
 def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
                       record: Path | None = None, lockstep: bool = True,
-                      speedup: float = 1.0) -> list[NodeSpec]:
-    """Sim + WMS per warehouse of the preset, and a recorder writing to `record`."""
+                      speedup: float = 1.0, mode: str = "heuristic",
+                      learn: LearnOptions | None = None) -> list[NodeSpec]:
+    """Sim + WMS per warehouse of the preset, a recorder writing to `record`, and in
+    --mode fl the fed_server. dl/fl: the WMS nodes learn PPO online (policy:=ppo
+    mode:=learn), checkpointing into learn.out."""
+    if mode not in MODES:
+        raise ConfigError(f"mode: {mode!r}: expected one of {', '.join(MODES)}")
     path = preset_path(preset)
+    params = preset_params(path)
     nodes = []
-    for m in preset_params(path):
+    for m in params:
         ns = f"/warehouse_{m}"
         sim = {"max_slots": slots, "lockstep": lockstep, "realtime_speedup": speedup,
                "wait_for_recorder": record is not None}
+        wms = {"wait_for_recorder": record is not None} | ({"policy": policy} if policy else {})
+        if mode != "heuristic":
+            # a WMS at its update or its round barrier holds its sim: give it time
+            sim["lockstep_timeout_s"] = 300.0
+            wms |= {"policy": "ppo", "mode": "learn", "policy_seed": learn.seed,
+                    "checkpoint": str(learn.out / f"warehouse_{m}" / "checkpoint.pt"),
+                    "ppo.rollout_steps": learn.rollout_steps}
+        if mode == "fl":
+            wms |= {"fed.enabled": True, "fed.keys_dir": str(learn.keys_dir or "")}
         nodes.append(NodeSpec("sim_warehouse", "sim_warehouse", ns, str(path), sim,
                               until_done=True))
-        wms = {"wait_for_recorder": record is not None} | ({"policy": policy} if policy else {})
         nodes.append(NodeSpec("wms_scheduler", "wms_scheduler", ns, str(path), wms))
+    if mode == "fl":
+        nodes.append(fed_server_node(params, learn))
     if record is not None:
         nodes.insert(0, NodeSpec("recorder", "recorder", "/", None, {"output": str(record)}))
     return nodes
+
+
+def fed_server_node(params: dict[int, dict], learn: LearnOptions) -> NodeSpec:
+    fleets = {m: WarehouseConfig.from_params(p).n_robots for m, p in params.items()}
+    if len(set(fleets.values())) != 1:
+        raise ConfigError(f"--mode fl: fleets of {fleets} robots: the paper's model "
+                          "federates warehouses of one fleet size only")
+    observations = {p.get("observation", "paper") for p in params.values()}
+    if len(observations) != 1:
+        raise ConfigError(f"--mode fl: observations {sorted(observations)} differ")
+    return NodeSpec("fed_server", "fed_server", "/", None, {
+        "warehouses": list(params), "n_robots": next(iter(fleets.values())),
+        "observation": observations.pop(), "init_seed": learn.seed,
+        "fed.seed": learn.seed, "fed.local_epochs": learn.local_epochs,
+        "fed.m_bar": learn.m_bar or len(params),
+        "checkpoint": str(learn.out / "fed_server.pt"),
+        "keys_dir": str(learn.keys_dir or "")})
 
 
 def load_graph_file(path: Path) -> list[NodeSpec]:

@@ -1,0 +1,138 @@
+"""The WMS node's side of the federation (paper Alg. 2) over ROS topics.
+
+The round, as the in-process FederatedTrainer runs it: after every Omega local PPO
+updates the WMS meets a barrier. Selected in the latest announced round n, it sends its
+weights on /fed/local_weights and waits for the global model of round n (version n + 1)
+and loads it; not selected, it waits for the announcement of round n + 1. The barrier
+is inside the report callback, before the slot's action, so a lockstep sim waits with
+it (give the sim a lockstep_timeout_s longer than a round). The federation callbacks run
+in their own callback group on a multi-threaded executor, so they arrive while the
+report callback waits. Before its first decision the WMS loads the latest global model
+(version 0 is the server's common initialisation; a WMS that restarts or joins late
+gets the newest one from the transient-local topic).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from wms_msgs.msg import FedRound
+from wms_msgs.msg import ModelWeights as ModelWeightsMsg
+
+from fed_server.client import FedClient
+from fed_server.rounds import RoundAnnouncement
+from fed_server.signing import KeyFileError, load_key, load_public_key
+from fed_server.validation import default_max_bytes
+from fed_server.weights import Architecture, ModelWeights, load_weights
+from sim_warehouse.config import ConfigError
+from wms_tools import qos, ros_fed
+
+FED_DEFAULTS = {"fed.enabled": False, "fed.keys_dir": "", "fed.wait_timeout_s": 120.0}
+
+
+class FedLink:
+    def __init__(self, node, agent, warehouse_id: int, opts: dict):
+        self.node, self.agent, self.m = node, agent, warehouse_id
+        self.timeout_s = float(opts["fed.wait_timeout_s"])
+        arch = Architecture.of_agent(agent)
+        key = server_key = None
+        if opts["fed.keys_dir"]:
+            keys = Path(opts["fed.keys_dir"])
+            try:
+                key = load_key(keys / f"warehouse_{warehouse_id}.key")
+                server_key = load_public_key(keys / "fed_server.pub")
+            except KeyFileError as e:
+                raise ConfigError(f"fed.keys_dir: {e}") from None
+        else:
+            node.get_logger().warning("fed.keys_dir empty: updates go unsigned and global "
+                                      "models are checked by digest only")
+        self.client = FedClient(warehouse_id, arch, key, server_key)
+        self.max_bytes = default_max_bytes(arch)
+        self.cond = threading.Condition()
+        self.announcement: RoundAnnouncement | None = None
+        self.latest: ModelWeights | None = None      # the newest accepted global model
+        self.loaded_version: int | None = None
+        self.sent: ModelWeights | None = None        # resent if its round is re-announced
+        self.updates_since_sync = 0
+        self.steps_at_sync = agent.steps
+        group = MutuallyExclusiveCallbackGroup()
+        self.pub = node.create_publisher(ModelWeightsMsg, "/fed/local_weights", qos.FED_UPDATES)
+        node.create_subscription(FedRound, "/fed/round", self.on_round, qos.LATCHED,
+                                 callback_group=group)
+        node.create_subscription(ModelWeightsMsg, "/fed/global_weights", self.on_global,
+                                 qos.LATCHED, callback_group=group)
+
+    # Federation callbacks (their own thread) ----------------------------------------
+    def on_round(self, msg: FedRound) -> None:
+        ann = ros_fed.msg_to_round(msg)
+        with self.cond:
+            self.announcement = ann
+            if self.sent is not None and self.sent.round == ann.round and self.m in ann.selected:
+                self.publish(self.sent)   # the server restarted inside the round
+            self.cond.notify_all()
+
+    def on_global(self, msg: ModelWeightsMsg) -> None:
+        try:
+            weights = ros_fed.msg_to_weights(msg, self.max_bytes)
+        except ValueError as e:
+            self.node.log.warning("global_oversized", f"global model refused: {e}")
+            return
+        rejection = self.client.accept_global(weights)
+        if rejection is not None:
+            self.node.log.warning(f"global_{rejection.code}",
+                                  f"global model refused: {rejection}")
+            return
+        with self.cond:
+            self.latest = weights
+            self.cond.notify_all()
+
+    # Barriers (the report callback's thread) ----------------------------------------
+    def wait_for(self, what: str, predicate) -> bool:
+        with self.cond:
+            if self.cond.wait_for(predicate, timeout=self.timeout_s):
+                return True
+        self.node.get_logger().warning(f"no {what} within fed.wait_timeout_s "
+                                       f"({self.timeout_s:.0f} s): training on locally")
+        return False
+
+    def start(self) -> None:
+        """Before the first decision: the latest global model (at least version 0)."""
+        if self.wait_for("global model", lambda: self.latest is not None):
+            self.load_latest()
+
+    def load_latest(self) -> None:
+        load_weights(self.agent, self.latest.arrays())
+        self.loaded_version = self.latest.round
+
+    def after_update(self) -> None:
+        """Called after each local PPO update; meets the barrier after Omega of them."""
+        if self.announcement is None and not self.wait_for(
+                "round announcement", lambda: self.announcement is not None):
+            return
+        ann = self.announcement
+        self.updates_since_sync += 1
+        if self.updates_since_sync < ann.local_epochs:
+            return
+        self.updates_since_sync = 0
+        n, selected = ann.round, self.m in ann.selected
+        if selected:
+            samples = self.agent.steps - self.steps_at_sync
+            update = self.client.make_update(self.agent, n, samples)
+            with self.cond:
+                self.sent = update
+                self.publish(update)
+            if self.wait_for(f"global model of round {n}",
+                             lambda: self.latest is not None and self.latest.round >= n + 1):
+                self.load_latest()
+        self.wait_for(f"announcement of round {n + 1}",
+                      lambda: self.announcement.round >= n + 1)
+        self.steps_at_sync = self.agent.steps
+        done = f"sent {samples} samples, holds version {self.loaded_version}" if selected \
+            else "not selected, trains on"
+        self.node.get_logger().info(f"round {n}: {done}")
+
+    def publish(self, update: ModelWeights) -> None:
+        self.pub.publish(ros_fed.weights_to_msg(update, time.time()))
