@@ -19,6 +19,7 @@ unsigned (digest checks only).
 
 from __future__ import annotations
 
+import array
 import json
 import sys
 import time
@@ -60,6 +61,9 @@ def make_core(p: dict) -> FedServerCore:
     p = {k: _typed(p, k, d) for k, d in {**FED_DEFAULTS, **NODE_DEFAULTS}.items()
          if not isinstance(d, list)} | {"warehouses": p["warehouses"]}
     ids = p["warehouses"]
+    if not isinstance(ids, list | tuple | array.array) or len(ids) == 0:
+        raise ConfigError(f"warehouses: {ids!r}: expected a non-empty list of warehouse ids")
+    ids = list(ids)
     if not all(isinstance(m, int) and not isinstance(m, bool) and 0 <= m < 2**16 for m in ids):
         raise ConfigError(f"warehouses: {ids!r}: expected ids in [0, 65535] (FedRound uint16)")
     for key in ("rounds", "n_robots", "init_seed"):
@@ -89,7 +93,7 @@ def make_core(p: dict) -> FedServerCore:
     torch.set_num_threads(1)  # only builds the initial model; the cores are shared
     agent = PPO(obs_dim, [N_ACTIONS] * p["n_robots"], PPOConfig(seed=p["init_seed"]))
     try:
-        core = FedServerCore(list(ids), Architecture.of_agent(agent), config,
+        core = FedServerCore(ids, Architecture.of_agent(agent), config,
                              initial_weights=agent_weights(agent), allow_list=allow_list,
                              server_key=server_key)
     except ValueError as e:
@@ -99,6 +103,11 @@ def make_core(p: dict) -> FedServerCore:
             core.load(p["checkpoint"])
         except ValueError as e:
             raise ConfigError(f"checkpoint: {e}") from None
+    elif p["checkpoint"]:
+        try:  # now rather than failing at the end of round 0
+            Path(p["checkpoint"]).parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ConfigError(f"checkpoint: {p['checkpoint']!r}: {e.strerror}") from None
     return core
 
 
@@ -106,7 +115,6 @@ class FedServer(Node):
     def __init__(self):
         super().__init__("fed_server")
         self.opts = ros_params.declare(self, {**FED_DEFAULTS, **NODE_DEFAULTS})
-        self.opts["warehouses"] = list(self.opts["warehouses"])
         self.core = make_core(self.opts)
         self.max_bytes = self.core.config.max_bytes or default_max_bytes(self.core.architecture)
         self.refused_unread = 0  # oversized before conversion: the core never saw them
@@ -157,7 +165,7 @@ class FedServer(Node):
     def on_update(self, msg: ModelWeights) -> None:
         try:
             update = msg_to_weights(msg, self.max_bytes)
-        except ValueError as e:
+        except ValueError as e:  # the message's types keep the rest in range: only the size
             self.refused_unread += 1
             self.log.warning("oversized", f"update refused: {e}")
             self.publish_status()
@@ -172,9 +180,7 @@ class FedServer(Node):
         if r.global_weights is not None:
             self.publish_global()
         if self.opts["checkpoint"]:
-            path = Path(self.opts["checkpoint"])
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self.core.save(path)
+            self.core.save(self.opts["checkpoint"])
         codes = dict(Counter(x.code for x in r.rejections))
         self.get_logger().info(
             f"round {r.round}: selected {list(r.selected)}, accepted {list(r.accepted)}, "

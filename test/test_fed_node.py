@@ -324,6 +324,7 @@ def test_sigkilled_server_resumes_at_the_same_round_from_its_checkpoint(tmp_path
     ({"fed__aggregation": "max"}, "fed.aggregation 'max'"),
     ({"fed__deadline_s": "soon"}, "fed.deadline_s: 'soon'"),
     ({"warehouses": [1, 70000]}, "warehouses: [1, 70000]"),
+    ({"warehouses": 3}, "warehouses: 3: expected a non-empty list"),
     ({"keys_dir": "/nonexistent"}, "keys_dir: /nonexistent/fed_server.key"),
 ])
 def test_bad_parameter_exits_2_with_one_line(params, key):
