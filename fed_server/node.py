@@ -27,6 +27,7 @@ from collections import Counter
 from pathlib import Path
 
 import rclpy
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -119,6 +120,7 @@ class FedServer(Node):
         self.max_bytes = self.core.config.max_bytes or default_max_bytes(self.core.architecture)
         self.refused_unread = 0  # oversized before conversion: the core never saw them
         self.log = OnceLogger(self.get_logger())
+        self.add_on_set_parameters_callback(self.on_set_parameters)
         self.round_pub = self.create_publisher(FedRound, "/fed/round", qos.LATCHED)
         self.global_pub = self.create_publisher(ModelWeights, "/fed/global_weights", qos.LATCHED)
         self.status_pub = self.create_publisher(String, "/fed/status", qos.LATCHED)
@@ -129,6 +131,12 @@ class FedServer(Node):
         self.log_start()
         self.publish_global()
         self.create_timer(TICK_S, self.tick)
+
+    def on_set_parameters(self, params) -> SetParametersResult:
+        # a round's rules are fixed when it is announced, and a checkpoint must match its
+        # server's warehouses, seed and model
+        names = ", ".join(p.name for p in params)
+        return SetParametersResult(successful=False, reason=f"{names}: read at start-up only")
 
     def log_start(self) -> None:
         c, log = self.core, self.get_logger()
