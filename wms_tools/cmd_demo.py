@@ -1,10 +1,18 @@
 """./wms demo: the paper graph over ROS for a fixed simulated time, recorded, summarised.
 
-Three sim_warehouse + three wms_scheduler nodes (fcfs_fastest) run lockstep with a
-recorder; afterwards the recording is read back with mcap-ros2-support and, per
-warehouse, the run's mean queue (with a batch-means 95% CI) is printed next to the
-eq 7 bound, the exact heterogeneous M/M/K value and the eq 1 approximation, and next to
-the same run in-process (same seed: it must match the ROS run exactly).
+--mode fl (default): three sim_warehouse + three learning wms_scheduler nodes and the
+fed_server run lockstep with a recorder: every 256 slots each WMS updates its PPO agent
+and the server averages them (FedAvg, keys made for the run). Afterwards, per warehouse:
+the mean queue during the ROS run (from the recording, read back with
+mcap-ros2-support), then, evaluated on the same held-out seeds (./wms evaluate's code):
+the federated agents, DL agents trained in-process for as many updates with the same
+seed (both sampling their actions, as in training), and the heuristics fcfs_fastest and
+nearest; with the eq 7 bound beside them. A
+few minutes of training teach PPO little: ./wms train trains for longer.
+
+--mode heuristic: the WMS nodes run --policy; the run's mean queue (with a batch-means
+95% CI) is printed next to the eq 7 bound, the exact heterogeneous M/M/K value, the eq 1
+approximation and the same run in-process (same seed: it must match the ROS run exactly).
 """
 
 from __future__ import annotations
@@ -16,15 +24,19 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import torch
 from mcap_ros2.reader import read_ros2_messages
 from rich.console import Console
 from rich.table import Table
 
 from sim_warehouse.config import ConfigError, load_preset
 from sim_warehouse.theory import warehouse_analysis
+from wms_scheduler.evaluation import evaluate, resolve_policies
 from wms_scheduler.policies import HEURISTICS, make_policy
+from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.runner import run_policy
-from wms_tools import graph, workspace
+from wms_scheduler.trainer import WarehouseLearner
+from wms_tools import cmd_keys, graph, workspace
 from wms_tools.cmd_launch import new_run_dir
 from wms_tools.stats import batch_means_ci
 
@@ -36,7 +48,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="paper", help="preset (default paper)")
     p.add_argument("--slots", type=int, default=2880,
                    help="slots to simulate (default 2880 = 4 simulated hours of 5 s slots)")
-    p.add_argument("--policy", default="fcfs_fastest", choices=HEURISTICS)
+    p.add_argument("--mode", choices=["fl", "heuristic"], default="fl",
+                   help="fl: federated PPO learning over ROS (default); heuristic: --policy")
+    p.add_argument("--policy", default="fcfs_fastest", choices=HEURISTICS,
+                   help="--mode heuristic: the WMS policy")
+    p.add_argument("--episodes", type=int, default=20,
+                   help="--mode fl: evaluation episodes per policy and warehouse")
     p.add_argument("--out", type=Path, help="run directory (default runs/<UTC time>)")
     return p
 
@@ -117,6 +134,8 @@ def main(argv: list[str]) -> int:
         print(f"wms demo: {e}", file=sys.stderr)
         return 2
     out = args.out or new_run_dir()
+    if args.mode == "fl":
+        return federated_demo(args, configs, out, console)
     recording = out / "recording.mcap"
     nodes = graph.graph_from_preset(args.preset, slots=args.slots, policy=args.policy,
                                     record=recording)
@@ -136,4 +155,75 @@ def main(argv: list[str]) -> int:
     (out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
     console.print(f"recording: {recording}\nsummary:   {out / 'summary.json'}\n"
                   f"node logs: {out / 'logs'}/")
+    return 0
+
+
+ROLLOUT = 256
+
+
+def federated_demo(args, configs, out: Path, console: Console) -> int:
+    recording = out / "recording.mcap"
+    keys = out / "keys"
+    cmd_keys.create(keys, ["fed_server", *(c.name for c in configs)], force=False)
+    learn = graph.LearnOptions(out, seed=0, rollout_steps=ROLLOUT, keys_dir=keys)
+    nodes = graph.graph_from_preset(args.preset, slots=args.slots, record=recording,
+                                    mode="fl", learn=learn)
+    updates = args.slots // ROLLOUT
+    console.print(f"wms demo: {len(configs)} warehouses x (sim_warehouse + learning "
+                  f"wms_scheduler) + fed_server + recorder, {args.slots} slots = {updates} "
+                  f"PPO updates and FedAvg rounds per warehouse; files in {out}")
+    code = graph.Supervisor(nodes, out / "logs").run()
+    if code != 0:
+        print(f"wms demo: the graph failed (exit {code}); logs in {out / 'logs'}",
+              file=sys.stderr)
+        return code
+    series = queue_series(recording)
+    rounds = sum(1 for m in read_ros2_messages(str(recording), topics=["/fed/global_weights"]))
+    console.print(f"FL over ROS: {rounds - 1} global models after the initial one; "
+                  f"training DL in-process for {updates} updates, then evaluating...")
+    torch.set_num_threads(1)
+    for cfg in configs:   # DL: the same seed and updates, no averaging
+        learner = WarehouseLearner.create(cfg, 1, 0, PPOConfig(rollout_steps=ROLLOUT))
+        for _ in range(updates):
+            learner.rollout_and_update()
+        learner.save(out / "dl" / cfg.name / "checkpoint.pt")
+    policies = {"FL (ROS)": str(out), "DL": str(out / "dl"), "fcfs_fastest": "fcfs_fastest",
+                "nearest": "nearest"}
+    results = {}
+    for label_, spec in policies.items():
+        # the agents sample, as they did in training: each robot's most probable action
+        # alone makes a young per-robot policy idle its robots all at once
+        pols, _ = resolve_policies(spec, configs, sample=True)
+        results[label_] = evaluate(configs, pols, episodes=args.episodes)
+    rows = []
+    for i, cfg in enumerate(configs):
+        queue = series.get(cfg.warehouse_id, {}).get("queue", np.zeros(0))
+        row = {"warehouse": cfg.name, "slots_recorded": int(queue.size),
+               "training_mean_queue": float(queue.mean()) if queue.size else None,
+               "eq7_bound": warehouse_analysis(cfg)["eq7_lq"]}
+        for label_, evals in results.items():
+            e = evals[i].estimates["mean_queue"]
+            row[label_] = {"mean_queue": e.mean, "ci95": e.half_width}
+        rows.append(row)
+    t = Table(title=f"Mean tasks waiting after each decision, {args.episodes} evaluation "
+                    f"episodes of {configs[0].episode_slots} slots (95% CI)")
+    for col in ("warehouse", "FL run", *policies, "eq 7"):
+        t.add_column(col, justify="right")
+    for r in rows:
+        t.add_row(r["warehouse"], "-" if r["training_mean_queue"] is None
+                  else f"{r['training_mean_queue']:.3f}",
+                  *(f"{r[k]['mean_queue']:.3f} ± {r[k]['ci95']:.3f}" for k in policies),
+                  f"{r['eq7_bound']:.3f}")
+    console.print(t)
+    console.print(f"FL and DL after {updates} updates of {ROLLOUT} slots each: a short run. "
+                  "Longer training: ./wms train --mode fl|dl, then ./wms evaluate.")
+    (out / "summary.json").write_text(json.dumps({"mode": "fl", "slots": args.slots,
+                                                  "updates": updates, "rounds": rounds - 1,
+                                                  "warehouses": rows}, indent=2) + "\n")
+    console.print(f"recording: {recording}\nsummary:   {out / 'summary.json'}\n"
+                  f"node logs: {out / 'logs'}/")
+    for r in rows:
+        if r["slots_recorded"] != args.slots:
+            print(f"wms demo: {r['warehouse']}: the recording holds {r['slots_recorded']} of "
+                  f"{args.slots} slots", file=sys.stderr)
     return 0
