@@ -81,3 +81,30 @@ def test_ros_federation_gives_the_in_process_global_models(tmp_path):
         for name, value in expected[version - 1].items():
             np.testing.assert_array_equal(got[name], value, err_msg=f"v{version} {name}")
     assert globals_seen[0].key_id and globals_seen[ROUNDS].key_id   # signed by the server
+
+
+def test_a_restarted_wms_resumes_from_its_checkpoint_and_the_latest_global_model(tmp_path):
+    env = graph_env()
+    server = start(node_command(
+        "fed_server", namespace="/", params_file=None, warehouses=[1], fed__m_bar=1,
+        fed__local_epochs=1, fed__deadline_s=60.0, n_robots=10, observation="paper"),
+        env, tmp_path / "server.log")
+    wms_cmd = node_command("wms_scheduler", policy="ppo", mode="learn", fed__enabled=True,
+                           checkpoint=str(tmp_path / "w1.pt"), **PPO_PARAMS)
+    try:
+        for run, slots in (("first", 2 * ROLLOUT + 1), ("again", 3)):
+            wms = start(wms_cmd, env, tmp_path / f"wms_{run}.log")
+            sim = start(node_command("sim_warehouse", max_slots=slots, lockstep_timeout_s=60.0),
+                        env, tmp_path / f"sim_{run}.log")
+            try:
+                assert sim.wait(90) == 0, (tmp_path / f"wms_{run}.log").read_text()[-2000:]
+            finally:
+                stop(sim, wms)
+        first = (tmp_path / "wms_first.log").read_text()
+        again = (tmp_path / "wms_again.log").read_text()
+        assert "starts from global model version 0" in first
+        assert "round 1: sent" in first
+        # the restart: its own checkpoint (2 updates), then the newest global (version 2)
+        assert "after 2 updates" in again and "starts from global model version 2" in again
+    finally:
+        stop(server)

@@ -102,6 +102,7 @@ class FedLink:
         """Before the first decision: the latest global model (at least version 0)."""
         if self.wait_for("global model", lambda: self.latest is not None):
             self.load_latest()
+            self.node.get_logger().info(f"starts from global model version {self.loaded_version}")
 
     def load_latest(self) -> None:
         load_weights(self.agent, self.latest.arrays())
