@@ -6,6 +6,14 @@ For the warehouse, nvec = [3] * K: per robot idle / storage / retrieval. A robot
 busy has only "idle" allowed, so its log-probability is 0 and its entropy 0: log-probs and
 entropy sum over the robots that can act.
 
+Two networks (PPOConfig.network). "mlp" is Table I: the whole observation in, K x 3 logits
+out, so its shapes are those of one fleet size. "per_robot" shares its weights over robots
+(a Deep Sets / PointNet-style layer): the observation is G global values then K blocks of
+F values, one per robot; each robot's logits come from its own block, the global values
+and a mean and max pooled summary of the fleet, the value from the global values and the
+pooled summary. No shape depends on K, so one model acts on any fleet size and
+warehouses of different fleets can average their weights (FedAvg).
+
 Reads against Alg. 1 and CleanRL's ppo.py: rollout (Alg. 1 lines 3-5), GAE (line 6),
 clipped surrogate eqs 13-14 (line 7), value regression eq 15 (line 8).
 """
@@ -17,6 +25,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 from torch import nn
+
+from .observation import PER_ROBOT_FEATURES
+
+NETWORKS = ("mlp", "per_robot")
 
 
 @dataclass
@@ -60,15 +72,27 @@ class PPOConfig:
     gradients would otherwise swamp the policy's under the shared gradient clipping)"""
     seed: int = 0
     """seeds the weights, the action sampling and the minibatch shuffling"""
+    network: str = "mlp"
+    """"mlp": Table I, shapes fixed by the fleet size; "per_robot": weights shared over
+    robots, any fleet size (the first hidden layer embeds each robot, the rest act on the
+    embedding and the fleet's pooled summary)"""
+    robot_features: int = PER_ROBOT_FEATURES
+    """per_robot: values per robot at the observation's end (the values before the
+    K = len(nvec) robot blocks are global); the default is the warehouse's "per_robot"
+    observation's"""
 
     def __post_init__(self):
         self.hidden = tuple(self.hidden)
+        if self.network not in NETWORKS:
+            raise ValueError(f"ppo.network: {self.network!r}: expected one of "
+                             f"{', '.join(NETWORKS)}")
         checks = {"learning_rate": self.learning_rate > 0,
                   "minibatch_size": self.minibatch_size >= 1,
                   "gamma": 0 < self.gamma <= 1, "clip_coef": self.clip_coef > 0,
                   "rollout_steps": self.rollout_steps >= 1,
                   "update_epochs": self.update_epochs >= 1,
-                  "gae_lambda": 0 <= self.gae_lambda <= 1, "hidden": len(self.hidden) >= 1}
+                  "gae_lambda": 0 <= self.gae_lambda <= 1, "hidden": len(self.hidden) >= 1,
+                  "robot_features": self.robot_features >= 1}
         for key, ok in checks.items():
             if not ok:
                 raise ValueError(f"ppo.{key}: {getattr(self, key)!r}: out of range")
@@ -100,6 +124,33 @@ class RunningMeanStd:
 
     def load_state_dict(self, d: dict) -> None:
         self.mean, self.var, self.count = np.array(d["mean"]), np.array(d["var"]), float(d["count"])
+
+
+class BlockNormalizer:
+    """Running statistics of observations made of G global values and K blocks of F values:
+    the global values per dimension, the blocks per feature over every robot, so neither
+    the statistics nor their shapes depend on K."""
+
+    def __init__(self, n_global: int, n_block: int):
+        self.n_global, self.n_block = n_global, n_block
+        self.global_rms = RunningMeanStd((n_global,))
+        self.block_rms = RunningMeanStd((n_block,))
+
+    def update(self, x: np.ndarray) -> None:
+        self.global_rms.update(x[:, :self.n_global])
+        self.block_rms.update(x[:, self.n_global:])   # reshaped to (N K, F) rows
+
+    def normalize(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
+        blocks = x[:, self.n_global:].reshape(len(x), -1, self.n_block)
+        return np.concatenate([self.global_rms.normalize(x[:, :self.n_global], clip),
+                               self.block_rms.normalize(blocks, clip).reshape(len(x), -1)], 1)
+
+    def state_dict(self) -> dict:
+        return {"global": self.global_rms.state_dict(), "block": self.block_rms.state_dict()}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.global_rms.load_state_dict(d["global"])
+        self.block_rms.load_state_dict(d["block"])
 
 
 def _mlp(sizes: list[int], out: int, out_gain: float) -> nn.Sequential:
@@ -144,6 +195,50 @@ class ActorCritic(nn.Module):
         return logp, entropy, self.value(obs).squeeze(-1)
 
 
+class _PooledRobots(nn.Module):
+    """Shared over robots: embed [global, robot k] with one tanh layer, pool the embeddings
+    (mean and max over robots), then an MLP, per robot (`per_robot_out`: on [embedding k,
+    mean, max], (B, K, out)) or for the fleet (on [global, mean, max], (B, out))."""
+
+    def __init__(self, n_global: int, n_robot: int, hidden: tuple[int, ...], out: int,
+                 out_gain: float, per_robot_out: bool):
+        super().__init__()
+        self.n_global, self.n_robot, self.per_robot_out = n_global, n_robot, per_robot_out
+        self.embed = _init(nn.Linear(n_global + n_robot, hidden[0]), np.sqrt(2))
+        width = 3 * hidden[0] if per_robot_out else n_global + 2 * hidden[0]
+        self.head = _mlp([width, *hidden[1:]], out, out_gain)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        g = obs[:, :self.n_global]
+        robots = obs[:, self.n_global:].reshape(len(obs), -1, self.n_robot)
+        k = robots.shape[1]
+        e = torch.tanh(self.embed(torch.cat([g.unsqueeze(1).expand(-1, k, -1), robots], -1)))
+        mean, top = e.mean(1), e.amax(1)
+        if self.per_robot_out:
+            fleet = torch.cat([mean, top], -1).unsqueeze(1).expand(-1, k, -1)
+            return self.head(torch.cat([e, fleet], -1))
+        return self.head(torch.cat([g, mean, top], -1))
+
+
+class PerRobotActorCritic(nn.Module):
+    """The "per_robot" network: policy and value are separate (as in Table I), each a
+    _PooledRobots; the same interface as ActorCritic, with K read from the observation."""
+
+    def __init__(self, n_global: int, n_robot: int, choices: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.n_global, self.n_robot, self.width = n_global, n_robot, choices
+        self.policy = _PooledRobots(n_global, n_robot, hidden, choices, 0.01, True)
+        self.value = _PooledRobots(n_global, n_robot, hidden, 1, 1.0, False)
+        # every robot has all choices; (1, width) broadcasts over any K
+        self.register_buffer("valid", torch.ones(1, choices, dtype=torch.bool))
+
+    def dist(self, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        logits = self.policy(obs)
+        return torch.log_softmax(logits.masked_fill(~(mask & self.valid), -1e9), dim=-1)
+
+    evaluate = ActorCritic.evaluate   # the same sums over robots, on this dist and value
+
+
 @dataclass
 class Rollout:
     obs: list = field(default_factory=list)
@@ -168,11 +263,17 @@ class PPO:
         self.obs_dim, self.nvec = obs_dim, list(nvec)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(c.seed)
-            self.net = ActorCritic(obs_dim, self.nvec, c.hidden)
+            if c.network == "per_robot":
+                self.net = _per_robot_net(obs_dim, self.nvec, c)
+            else:
+                self.net = ActorCritic(obs_dim, self.nvec, c.hidden)
         # fused: one kernel for all parameters, a third faster on CPU for these small nets
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=c.learning_rate, eps=1e-5,
                                           fused=True)
-        self.obs_rms = RunningMeanStd((obs_dim,))
+        if c.network == "per_robot":
+            self.obs_rms = BlockNormalizer(self.net.n_global, self.net.n_robot)
+        else:
+            self.obs_rms = RunningMeanStd((obs_dim,))
         self.return_rms = RunningMeanStd(())
         self.returns: np.ndarray | None = None   # running discounted return per environment
         self.sample_gen = torch.Generator().manual_seed(c.seed + 1)
@@ -186,15 +287,28 @@ class PPO:
     # Acting -----------------------------------------------------------------------
     @property
     def architecture_id(self) -> str:
+        """What two agents must share to average their weights. per_robot: not K."""
         hidden = "x".join(map(str, self.config.hidden))
+        if self.config.network == "per_robot":
+            return (f"ppo-per-robot-v1:global={self.net.n_global}:robot={self.net.n_robot}:"
+                    f"choices={self.net.width}:h={hidden}")
         return f"ppo-mlp-v1:obs={self.obs_dim}:nvec={','.join(map(str, self.nvec))}:h={hidden}"
 
-    def full_mask(self, n: int) -> np.ndarray:
-        return np.repeat(self.net.valid.numpy()[None], n, axis=0)
+    def full_mask(self, n: int, dims: int | None = None) -> np.ndarray:
+        """Everything allowed, (n, dims, width); dims: per_robot's K (default len(nvec))."""
+        valid = self.net.valid.numpy()
+        if self.config.network == "per_robot":
+            valid = np.repeat(valid, len(self.nvec) if dims is None else dims, axis=0)
+        return np.repeat(valid[None], n, axis=0)
 
     def _obs(self, obs: np.ndarray, learn: bool) -> torch.Tensor:
         obs = np.asarray(obs, np.float32)
-        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+        if self.config.network == "per_robot":
+            g, f = self.net.n_global, self.net.n_robot
+            if obs.ndim != 2 or obs.shape[1] < g + f or (obs.shape[1] - g) % f:
+                raise ValueError(f"observation shape {obs.shape}: expected (N, {g} + {f} K) "
+                                 "for K >= 1 robots")
+        elif obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise ValueError(f"observation shape {obs.shape}: expected (N, {self.obs_dim})")
         if self.config.norm_obs:
             if learn:
@@ -207,7 +321,12 @@ class PPO:
             deterministic: bool = False) -> np.ndarray:
         """Actions (N, dims) for observations (N, D); with learn, the step is kept for update()."""
         x = self._obs(obs, learn)
-        m = torch.as_tensor(np.asarray(self.full_mask(len(x)) if mask is None else mask, bool))
+        dims = self._dims(x)
+        m = torch.as_tensor(np.asarray(self.full_mask(len(x), dims) if mask is None else mask,
+                                       bool))
+        want = (len(x), dims, self.net.width)
+        if self.config.network == "per_robot" and tuple(m.shape) != want:
+            raise ValueError(f"mask shape {tuple(m.shape)}: expected {want}")
         logp_all = self.net.dist(x, m)
         if deterministic:
             action = logp_all.argmax(-1)
@@ -218,6 +337,12 @@ class PPO:
             logp = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1).sum(-1)
             self._pending = (x, m, action, logp, self.net.value(x).squeeze(-1))
         return action.numpy()
+
+    def _dims(self, x: torch.Tensor) -> int:
+        """Action dimensions of observations x: per_robot's K, else len(nvec)."""
+        if self.config.network == "per_robot":
+            return (x.shape[1] - self.net.n_global) // self.net.n_robot
+        return len(self.nvec)
 
     def record(self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
                final_obs: np.ndarray | None = None) -> None:
@@ -357,3 +482,14 @@ class PPO:
         agent = cls(d["obs_dim"], d["nvec"], PPOConfig(**d["config"]))
         agent.load_state_dict(d)
         return agent
+
+
+def _per_robot_net(obs_dim: int, nvec: list[int], c: PPOConfig) -> PerRobotActorCritic:
+    k, f = len(nvec), c.robot_features
+    if len(set(nvec)) != 1:
+        raise ValueError(f"nvec {nvec}: the per_robot network needs one choice count for "
+                         "every robot (its weights are shared)")
+    if obs_dim - f * k < 0:
+        raise ValueError(f"observation of {obs_dim} values: too few for {k} robots of "
+                         f"{f} features (ppo.robot_features) for the per_robot network")
+    return PerRobotActorCritic(obs_dim - f * k, f, nvec[0], c.hidden)

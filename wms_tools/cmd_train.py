@@ -29,7 +29,7 @@ from fed_server.rounds import FedConfig
 from sim_warehouse.config import ConfigError, load_preset
 from wms_scheduler.federated import FederatedTrainer
 from wms_scheduler.observation import OBSERVATIONS
-from wms_scheduler.ppo import PPOConfig
+from wms_scheduler.ppo import NETWORKS, PPOConfig
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
 from wms_scheduler.trainer import WarehouseLearner, train_seed
 from wms_tools import plots, workspace
@@ -64,11 +64,19 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (1: the networks are small; the engine is numpy)")
     p.add_argument("--checkpoint-every", type=int, default=10, help="updates between checkpoints")
+    p.add_argument("--hidden", type=_hidden, default=PPOConfig.hidden,
+                   help="PPO: hidden layer widths, comma-separated "
+                        f"(default {','.join(map(str, PPOConfig.hidden))}, Table I)")
     for name, f in PPOConfig.__dataclass_fields__.items():
-        if name in ("hidden", "seed"):
+        if name in _NOT_FLAGS:
             continue
         flag = "--" + name.replace("_", "-")
-        if f.type in ("bool", bool):
+        if name == "network":
+            p.add_argument(flag, choices=NETWORKS, default=f.default,
+                           help=f"PPO: mlp (Table I, one fleet size) or per_robot (weights "
+                                f"shared over robots, any fleet size; needs --observation "
+                                f"per_robot) (default {f.default})")
+        elif f.type in ("bool", bool):
             p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"),
                            default=f.default, help=f"PPO: {name} (default {f.default})")
         else:
@@ -78,10 +86,28 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+#: PPOConfig fields without a flag of their own: the seed is --seed, robot_features
+#: follows from the observation, hidden has its own parser
+_NOT_FLAGS = ("hidden", "seed", "robot_features")
+
+
+def _hidden(text: str) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected widths like 128,128,128") from None
+    if not widths or min(widths) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: widths must be >= 1")
+    return widths
+
+
 def ppo_config(args) -> PPOConfig:
     values = {n: getattr(args, n) for n in PPOConfig.__dataclass_fields__
-              if n not in ("hidden", "seed")}
-    return PPOConfig(seed=args.seed, **values)
+              if n not in _NOT_FLAGS}
+    if values["network"] == "per_robot" and args.observation != "per_robot":
+        raise ConfigError(f"--network per_robot: needs --observation per_robot (robot blocks "
+                          f"of the same features for every robot), not {args.observation!r}")
+    return PPOConfig(seed=args.seed, hidden=args.hidden, **values)
 
 
 def main(argv: list[str]) -> int:
