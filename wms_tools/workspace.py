@@ -58,6 +58,7 @@ COMMANDS = {
     "train": "train the PPO agents, federated (FedAvg) or each alone (DL)",
     "evaluate": "mean queue, reward, throughput, utilisation of a policy, with 95% CIs",
     "optimal": "solve a small slotted warehouse MDP exactly: the optimal average queue",
+    "reproduce": "reproduce the paper's experiments and figures (FL vs DL) from data",
     "bench": "measure speed and memory side by side, JSON out",
     "keys": "create, list and revoke the federation's Ed25519 signing keys and allow-list",
 }

@@ -1,0 +1,222 @@
+"""The paper's experiments (section IV), run in-process with the graph's own code.
+
+Training: for every seed, the three warehouses of a preset learn DL (each alone) and FL
+(wms_scheduler.federated: the fed_server's round code), from the same initial model,
+for the same number of PPO updates; jobs run in parallel processes, one per core.
+Evaluation: every trained policy, sampling its actions as in training, on held-out
+seeds (wms_scheduler.evaluation), next to the heuristics and the queueing bounds; and
+over the grid of arrival rates of Figs 7-8. Every number lands in results.json; the
+figures and RESULTS.md are drawn from it alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+from sim_warehouse.config import load_preset
+from sim_warehouse.theory import warehouse_analysis
+from wms_tools.stats import mean_ci
+
+GRID = tuple(range(1, 7))   # lambda_I and lambda_O per minute, Figs 7-8
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    seeds: int = 5
+    updates: int = 30          # PPO updates per warehouse (FL: rounds x Omega)
+    envs: int = 8              # parallel copies of each warehouse
+    rollout_steps: int = 256
+    learning_rate: float = 1e-3
+    omega: int = 1             # FL local epochs per round
+    m_bar: int = 3             # FL warehouses per round
+    eval_episodes: int = 30
+    grid_episodes: int = 4
+    ablation: tuple = ((4, 3), (1, 1), (1, 2))   # (Omega, M-bar) besides the main one
+    ablation_seeds: int = 2
+
+
+QUICK = Plan(seeds=2, updates=6, envs=2, rollout_steps=256, eval_episodes=6, grid_episodes=1,
+             ablation=((2, 3), (1, 1)), ablation_seeds=1)
+
+
+def train_job(preset: str, mode: str, seed: int, plan: Plan, omega: int, m_bar: int,
+              out: Path) -> dict:
+    """One training run of all warehouses (a separate process): saves the checkpoints
+    under `out` and returns the per-episode logs."""
+    import torch
+
+    from fed_server.rounds import FedConfig
+    from wms_scheduler.federated import FederatedTrainer
+    from wms_scheduler.ppo import PPOConfig
+    from wms_scheduler.trainer import WarehouseLearner
+
+    torch.set_num_threads(1)
+    start = time.monotonic()
+    ppo = PPOConfig(seed=seed, rollout_steps=plan.rollout_steps,
+                    learning_rate=plan.learning_rate)
+    learners = [WarehouseLearner.create(c, plan.envs, seed, ppo) for c in load_preset(preset)]
+    if mode == "fl":
+        fed = FederatedTrainer(learners, FedConfig(m_bar=m_bar, local_epochs=omega, seed=seed),
+                               init_seed=seed)
+        for _ in range(plan.updates // omega):
+            fed.round()
+    else:
+        for _ in range(plan.updates):
+            for ln in learners:
+                ln.rollout_and_update()
+    for ln in learners:
+        ln.save(out / ln.config.name / "checkpoint.pt")
+    return {"mode": mode, "seed": seed, "omega": omega, "m_bar": m_bar, "dir": str(out),
+            "wall_s": time.monotonic() - start,
+            "logs": {ln.config.name: _windows(ln, plan.envs) for ln in learners}}
+
+
+def _windows(learner, envs: int) -> dict:
+    """Per episode window: the mean over the parallel copies (they end windows together)."""
+    log = learner.log
+    n = len(log) // envs
+    reward = np.array([e.reward for e in log[:n * envs]]).reshape(n, envs).mean(1)
+    queue = np.array([e.mean_queue for e in log[:n * envs]]).reshape(n, envs).mean(1)
+    return {"reward": reward.tolist(), "queue": queue.tolist()}
+
+
+def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
+    """Train, evaluate, and return the results (figures and RESULTS.md come from them)."""
+    import torch
+
+    # one thread: these networks are small, and torch's thread pool spinning against the
+    # training processes made the evaluation 30x slower
+    torch.set_num_threads(1)
+    started = time.monotonic()
+    jobs = [("dl", s, plan.omega, plan.m_bar) for s in range(plan.seeds)]
+    jobs += [("fl", s, plan.omega, plan.m_bar) for s in range(plan.seeds)]
+    jobs += [("fl", s, om, mb) for om, mb in plan.ablation for s in range(plan.ablation_seeds)]
+    done = []
+    workers = min(len(jobs), max(1, len(os.sched_getaffinity(0))))
+    with ProcessPoolExecutor(workers) as pool:
+        futures = [pool.submit(train_job, preset, mode, s, plan, om, mb,
+                               out / "models" / f"{mode}_omega{om}_mbar{mb}_seed{s}")
+                   for mode, s, om, mb in jobs]
+        for f in as_completed(futures):
+            done.append(f.result())
+            if progress:
+                progress(len(done), len(jobs))
+    train_s = time.monotonic() - started
+    configs = load_preset(preset)
+    results = {"preset": preset, "plan": dataclasses.asdict(plan), "commit": _commit(),
+               "train_wall_s": train_s, "warehouses": [c.name for c in configs],
+               "theory": {c.name: _theory(c) for c in configs}}
+    main = [j for j in done if (j["omega"], j["m_bar"]) == (plan.omega, plan.m_bar)]
+    results["curves"] = _curves(main, configs)
+    results["evaluation"] = _evaluate_all(main, configs, plan)
+    results["ablation"] = _ablation(done, configs, plan)
+    results["grid"] = _grid(main, configs, plan)
+    results["wall_s"] = time.monotonic() - started
+    return results
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=Path(__file__).parent).stdout.strip()
+    except OSError:
+        return "unknown"
+
+
+def _theory(cfg) -> dict:
+    a = warehouse_analysis(cfg)
+    return {k: a[k] for k in ("rho", "eq7_lq", "ctmc_lq", "eq1_lq", "pooled_lq_lower")}
+
+
+def _band(rows: list[list[float]]) -> dict:
+    """Mean and 95% CI half-width over seeds, per episode (rows cut to the shortest)."""
+    n = min(len(r) for r in rows)
+    x = np.array([r[:n] for r in rows])
+    ci = [mean_ci(x[:, i]) for i in range(n)]
+    return {"mean": [m for m, _ in ci], "ci95": [h for _, h in ci]}
+
+
+def _curves(jobs: list[dict], configs) -> dict:
+    out = {}
+    for mode in ("fl", "dl"):
+        mine = [j for j in jobs if j["mode"] == mode]
+        out[mode] = {c.name: {k: _band([j["logs"][c.name][k] for j in mine])
+                              for k in ("reward", "queue")} for c in configs}
+    return out
+
+
+def _policy_queues(dirs: list[str], configs, episodes: int) -> list[list[float]]:
+    """Per trained run, per warehouse: the mean queue over the evaluation episodes."""
+    from wms_scheduler.evaluation import evaluate, resolve_policies
+
+    per_run = []
+    for d in dirs:
+        pols, _ = resolve_policies(d, configs, sample=True)
+        per_run.append([e.estimates["mean_queue"].mean
+                        for e in evaluate(configs, pols, episodes=episodes)])
+    return per_run
+
+
+def _evaluate_all(jobs: list[dict], configs, plan: Plan) -> dict:
+    from wms_scheduler.evaluation import evaluate, resolve_policies
+
+    out = {}
+    for mode in ("fl", "dl"):
+        runs = _policy_queues([j["dir"] for j in jobs if j["mode"] == mode], configs,
+                              plan.eval_episodes)
+        out[mode] = {c.name: dict(zip(("mean", "ci95"), mean_ci([r[i] for r in runs])),
+                                  seeds=[r[i] for r in runs]) for i, c in enumerate(configs)}
+    for name in ("fcfs_fastest", "nearest"):
+        pols, _ = resolve_policies(name, configs)
+        ev = evaluate(configs, pols, episodes=plan.eval_episodes)
+        out[name] = {c.name: {"mean": e.estimates["mean_queue"].mean,
+                              "ci95": e.estimates["mean_queue"].half_width}
+                     for c, e in zip(configs, ev)}
+    return out
+
+
+def _ablation(jobs: list[dict], configs, plan: Plan) -> list[dict]:
+    rows = []
+    settings = [(plan.omega, plan.m_bar), *plan.ablation]
+    for om, mb in settings:
+        mine = [j for j in jobs if j["mode"] == "fl" and (j["omega"], j["m_bar"]) == (om, mb)]
+        mine = sorted(mine, key=lambda j: j["seed"])[:plan.ablation_seeds]
+        runs = _policy_queues([j["dir"] for j in mine], configs, plan.eval_episodes)
+        rows.append({"omega": om, "m_bar": mb, "seeds": len(mine), "queue": {
+            c.name: dict(zip(("mean", "ci95"), mean_ci([r[i] for r in runs])))
+            for i, c in enumerate(configs)}})
+    return rows
+
+
+def _grid(jobs: list[dict], configs, plan: Plan) -> dict:
+    """Mean queue over lambda_I x lambda_O for FL and DL (mean over seeds), per warehouse."""
+    from wms_scheduler.evaluation import evaluate, resolve_policies
+
+    points = [(li, lo) for li in GRID for lo in GRID]
+    out = {"rates_per_min": list(GRID)}
+    for mode in ("fl", "dl"):
+        per_seed = []
+        for j in (j for j in jobs if j["mode"] == mode):
+            grid_cfgs = [dataclasses.replace(c, rate_storage_per_min=float(li),
+                                             rate_retrieval_per_min=float(lo))
+                         for c in configs for li, lo in points]
+            trained, _ = resolve_policies(j["dir"], configs, sample=True)
+            pols = [p for p in trained for _ in points]
+            ev = evaluate(grid_cfgs, pols, episodes=plan.grid_episodes)
+            per_seed.append(np.array([e.estimates["mean_queue"].mean for e in ev]))
+        mean = np.mean(per_seed, axis=0).reshape(len(configs), len(GRID), len(GRID))
+        out[mode] = {c.name: mean[i].tolist() for i, c in enumerate(configs)}
+    rho = [[warehouse_analysis(dataclasses.replace(c, rate_storage_per_min=float(li),
+                                                   rate_retrieval_per_min=float(lo)))["rho"]
+            for li, lo in points] for c in configs]
+    out["rho"] = {c.name: np.reshape(r, (len(GRID), len(GRID))).tolist()
+                  for c, r in zip(configs, rho)}
+    return out
+
