@@ -37,7 +37,8 @@ def _positive(x, what: str) -> None:
 
 
 def test_machine_facts(quick):
-    assert quick["quick"] is True and quick["sections"] == ["engine", "ros", "peers", "ppo"]
+    assert quick["quick"] is True and quick["sections"] == ["engine", "ros", "peers", "ppo",
+                                                            "fed"]
     m = quick["machine"]
     _positive(m["cpu_count"], "cpu_count")
     assert m["python"].count(".") == 2 and m["numpy"]
@@ -229,6 +230,88 @@ def test_sb3_gets_our_network_and_objective():
 
 def _shapes(*modules) -> list[tuple[int, ...]]:
     return [tuple(p.shape) for m in modules for p in m.parameters()]
+
+
+def test_fed_section(quick):
+    """Shape and invariants of the federation bench: every round aggregated every selected
+    update and reached every client; bytes add up; no time is asserted."""
+    f = quick["fed"]
+    assert {"latency", "bytes", "server_cpu", "clients", "m_bar"} <= set(f["notes"])
+    nets = f["networks"]
+    assert [(n["params"]["warehouses"], n["params"]["m_bar"]) for n in nets] == \
+        [(3, 3), (30, 10)]
+    assert len({n["params"]["ros_domain_id"] for n in nets}) == len(nets)
+    for n in nets:
+        p = n["params"]
+        what = f"{p['warehouses']} warehouses"
+        assert p["signed"] is True and p["aggregation"] == "mean" and p["n_robots"] == 10
+        # more updates at once than the server's reader keeps would be lost (NOTES["m_bar"])
+        assert p["m_bar"] <= p["server_update_queue_depth"]
+        floats = p["model_floats"]
+        assert n["update_data_bytes"] == n["global_data_bytes"] == 4 * floats
+        rounds = n["rounds_detail"]
+        assert [r["round"] for r in rounds] == list(range(p["warmup_rounds"],
+                                                          p["warmup_rounds"] + p["rounds"]))
+        for r in rounds:
+            assert r["selected"] == r["aggregated_updates"] == p["m_bar"], (what, r["round"])
+            _positive(r["latency_s"], f"{what} latency")
+            assert 0 < r["first_client_s"] <= r["latency_s"]
+            assert r["client_check_cpu_s"] > 0 and r["publish_spread_s"] >= 0
+            assert len(r["update_bytes"]) == p["m_bar"]
+            # serialized: the data plus the header, strings, tensor specs and signature
+            assert all(b > d for b, d in zip(r["update_bytes"], r["update_data_bytes"]))
+            assert r["global_bytes"] > r["global_data_bytes"] == 4 * floats
+            assert r["bytes_per_round"] == sum(r["update_bytes"]) + r["global_bytes"]
+            assert r["bytes_per_round"] >= p["m_bar"] * 4 * floats + r["global_data_bytes"]
+            assert r["bytes_delivered_per_round"] == \
+                sum(r["update_bytes"]) + p["warehouses"] * r["global_bytes"]
+        lat = n["latency_s"]
+        assert lat["min"] <= lat["median"] <= lat["p90"] <= lat["max"]
+        assert lat["median"] == pytest.approx(float(np.median([r["latency_s"] for r in rounds])))
+        assert lat["p90"] == pytest.approx(float(np.quantile([r["latency_s"] for r in rounds],
+                                                             0.9)))
+        assert n["bytes_per_round"] == rounds[0]["bytes_per_round"]
+        s = n["server"]
+        _positive(s["wall_s_per_round"], f"{what} server wall")
+        _positive(s["cpu_s_per_round_schedstat"], f"{what} server cpu (schedstat)")
+        _positive(s["cpu_s_startup"], f"{what} server start-up cpu")
+        assert s["cpu_s_per_round"] >= 0 and s["clk_tck"] > 0
+        # no more CPU than the machine's cores can give in the window
+        assert s["cpu_utilisation"] <= 1.1 * quick["machine"]["cpu_count"]
+        assert n["refused_globals"] == []
+    # the larger network: more updates and readers, so more bytes
+    assert nets[1]["bytes_per_round"] > nets[0]["bytes_per_round"]
+    assert nets[1]["bytes_delivered_per_round"] > nets[1]["bytes_per_round"]
+
+
+def test_fed_helpers():
+    import os
+
+    from wms_tools.bench_fed import _cpu_s, _quantile
+    from wms_tools.cmd_bench import _networks
+
+    xs = [0.3, 0.1, 0.7, 0.2, 0.5]
+    for q in (0.0, 0.5, 0.9, 1.0):
+        assert _quantile(xs, q) == pytest.approx(float(np.quantile(xs, q)))
+    assert _networks("3:3,30:10") == ((3, 3), (30, 10))
+    for bad in ("3", "3:4", "0:0", "a:b", "3:3,"):
+        with pytest.raises(ValueError):
+            _networks(bad)
+    # /proc/<pid>/stat read right: this process's utime + stime as os.times() has them
+    sum(i * i for i in range(200_000))  # some CPU time to read
+    t = os.times()
+    assert _cpu_s(os.getpid()) == pytest.approx(t.user + t.system, abs=0.05)
+
+
+@pytest.mark.parametrize("args, key", [
+    (["--fed-networks", "3:4"], "--fed-networks"),
+    (["--fed-networks", "30"], "--fed-networks"),
+    (["--fed-rounds", "0"], "--fed-rounds"),
+])
+def test_bad_fed_usage_exits_2(args, key):
+    run = subprocess.run([str(ROOT / "wms"), "bench", "--only", "fed", *args], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and key in run.stderr, run.stderr
 
 
 def test_bad_usage_exits_2():

@@ -27,6 +27,11 @@ ppo     PPO training on config/paper.yaml warehouse 1: our PPO (on the batched e
         own process: env-steps/s, the time split (env / rest of rollout / updates), peak
         RSS, and the trained policies' mean queue on the same evaluation seeds; the
         verdict on the 3x target against MaskablePPO. See wms_tools/bench_ppo.py.
+fed     Federated rounds over ROS: the real fed_server process (signed) and emulated WMSs
+        in the bench process, for the paper's 3 warehouses (M-bar 3) and for 30 (M-bar
+        10): round latency from the last update sent to every client holding the checked
+        global (median, p90), bytes per round (serialized updates and global), the
+        server's CPU and wall time per round. See wms_tools/bench_fed.py.
 
 Timings depend on the machine and its load: the JSON carries the machine's facts and
 every measurement's parameters, and nothing here asserts a time.
@@ -53,7 +58,7 @@ from pathlib import Path
 
 from wms_tools import workspace
 
-SECTIONS = ("engine", "ros", "peers", "ppo")
+SECTIONS = ("engine", "ros", "peers", "ppo", "fed")
 REQUIREMENTS = workspace.ROOT / "requirements-bench.txt"
 
 # sizes: (full, quick)
@@ -69,6 +74,7 @@ SIZES = {
     "ppo_updates": (20, 1),
     "ppo_eval_warehouses": (32, 8),
     "ppo_eval_slots": (720, 360),
+    "fed_rounds": (10, 3),
 }
 
 
@@ -332,6 +338,30 @@ def bench_ppo(quick: bool, seed: int, updates: int | None, envs: int | None) -> 
                                                    flush=True))
 
 
+# Federation --------------------------------------------------------------------------
+def bench_fed(quick: bool, seed: int, domain_id: int, rounds: int | None,
+              networks: tuple[tuple[int, int], ...] | None) -> dict:
+    from wms_tools import bench_fed as bf
+
+    return bf.compare(rounds or SIZES["fed_rounds"][1 if quick else 0], domain_id, seed,
+                      log=lambda msg: print(f"wms bench: {msg}", file=sys.stderr, flush=True),
+                      networks=networks or bf.NETWORKS)
+
+
+def _networks(text: str) -> tuple[tuple[int, int], ...]:
+    """'3:3,30:10' -> ((3, 3), (30, 10)); ValueError naming the bad part."""
+    out = []
+    for part in text.split(","):
+        try:
+            m, m_bar = (int(x) for x in part.split(":"))
+        except ValueError:
+            raise ValueError(f"{part!r}: expected WAREHOUSES:M_BAR") from None
+        if not 1 <= m_bar <= m <= 65535:
+            raise ValueError(f"{part!r}: need 1 <= M_BAR <= WAREHOUSES <= 65535")
+        out.append((m, m_bar))
+    return tuple(out)
+
+
 # Command -----------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -341,7 +371,8 @@ def parser() -> argparse.ArgumentParser:
                "slots/s of one sim + one WMS), peers (the same M/G/K warehouse in our engine,\n"
                "SimPy and Ciw: wall times, mean queues with 95% CIs, agreement), ppo (our PPO\n"
                "vs stable-baselines3 and MaskablePPO: env-steps/s, peak RSS, learned mean\n"
-               "queue). JSON on\n"
+               "queue), fed (federated rounds over ROS: latency, bytes, server CPU per\n"
+               "round). JSON on\n"
                "stdout; progress on stderr. Installs requirements-bench.txt on first use.")
     p.add_argument("--quick", action="store_true", help="small sizes (about 30 s)")
     p.add_argument("--only", action="append", choices=SECTIONS,
@@ -357,13 +388,18 @@ def parser() -> argparse.ArgumentParser:
                    "steps x envs each (default 20, quick 1)")
     p.add_argument("--ppo-envs", type=int, help="ppo: parallel environments of every trainer "
                    "(default 8, quick 4)")
-    p.add_argument("--domain-id", type=int, help="ros: ROS_DOMAIN_ID of the bench's graph "
-                   "(default 30 + pid %% 60)")
+    p.add_argument("--fed-rounds", type=int, help="fed: measured rounds per network, after "
+                   "one warm-up round (default 10, quick 3)")
+    p.add_argument("--fed-networks", metavar="M:MBAR,...", help="fed: the networks, as "
+                   "warehouses:M-bar pairs (default 3:3,30:10)")
+    p.add_argument("--domain-id", type=int, help="ros, fed: ROS_DOMAIN_ID of the bench's "
+                   "graph (default 30 + pid %% 60); fed's networks take it and the next ones")
     return p
 
 
 def _check(args) -> str | None:
-    for name in ("tasks", "replications", "ros_slots", "ppo_updates", "ppo_envs"):
+    for name in ("tasks", "replications", "ros_slots", "ppo_updates", "ppo_envs",
+                 "fed_rounds"):
         v = getattr(args, name)
         if v is not None and v < 1:
             return f"--{name.replace('_', '-')}: {v}: must be >= 1"
@@ -371,6 +407,11 @@ def _check(args) -> str | None:
         return f"--replications: {args.replications}: needs >= 2 for a CI"
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         return f"--domain-id: {args.domain_id}: must be in 0..232"
+    if args.fed_networks is not None:
+        try:
+            _networks(args.fed_networks)
+        except ValueError as e:
+            return f"--fed-networks: {e}"
     return None
 
 
@@ -409,6 +450,11 @@ def main(argv: list[str]) -> int:
             result["peers"] = bench_peers(args.quick, args.seed, args.tasks, args.replications)
         if "ppo" in sections:
             result["ppo"] = bench_ppo(args.quick, args.seed, args.ppo_updates, args.ppo_envs)
+        if "fed" in sections:
+            domain = args.domain_id if args.domain_id is not None else default_domain_id()
+            print("wms bench: fed", file=sys.stderr, flush=True)
+            nets = _networks(args.fed_networks) if args.fed_networks else None
+            result["fed"] = bench_fed(args.quick, args.seed, domain, args.fed_rounds, nets)
         result["bench_wall_s"] = time.perf_counter() - start
     except (RuntimeError, OSError, subprocess.SubprocessError) as e:
         print(f"wms bench: {e}", file=sys.stderr)

@@ -1,0 +1,462 @@
+"""Federated rounds over ROS: round latency, bytes and server CPU per round.
+
+Used by ``./wms bench --only fed``. For each network (the paper's 3 warehouses, and 30)
+the real ``fed_server`` node runs as its own process (``./wms run fed_wms fed_server``,
+signed mode: keys made here with :mod:`fed_server.signing` in a temporary directory),
+and the bench process emulates the warehouses' WMSs: each has its own rclpy context
+(hence its own DDS participant, as a WMS process has), a publisher on
+``/fed/local_weights`` and subscriptions to ``/fed/round`` and ``/fed/global_weights``
+with the QoS of ``wms_scheduler.fed_link``, and a PPO agent of the paper's architecture
+(``PPO(observation_size("paper", 10), [3] * 10)``; three seeds, shared round-robin). No
+WMS trains: the rounds carry the agents' fixed weights, and the server's work depends on
+their size, not their values.
+
+A round r, as the bench drives it:
+
+1. every client has received the announcement of round r (latched ``/fed/round``);
+2. the bench builds each selected client's signed update
+   (``fed_server.client.make_update``) and its message, outside the timing;
+3. after a random pause in [0, TICK_S) (below), it publishes them one after another, each
+   from its client's own writer; ``t0`` = just before the last one is published;
+4. every client, selected or not (every WMS loads every global, ``fed_link.on_global``),
+   converts the global model it receives and checks it with
+   ``fed_server.client.check_global`` (size, sender, digest, the server's Ed25519
+   signature, version, architecture, finite values); ``t1`` = when the last client's
+   check passed. ``latency = t1 - t0``.
+
+It includes, in order: the last update's serialisation and transfer, the server's
+conversion and validation of it (digest, signature, architecture, NaN check), the wait
+for the server's next timer tick (``fed_server.node.TICK_S``, 50 ms: a round closes on a
+tick, not when its last update arrives), the aggregation (FedAvg, eq 18), signing and
+publishing the global, its transfer to every client and every client's check. The server
+also announces on a tick, so a client answering at once would always send at the same
+phase of the timer and wait almost a whole tick every round; real WMSs send when their
+local training ends, at any phase, hence the pause, drawn from ``random.Random(seed)``.
+
+The clients' checks run in this process, on its threads: for 30 warehouses that is 30
+checks one process does, where 30 WMS processes would do them in parallel
+(``client_check_cpu_s_per_round`` is their CPU time).
+
+Bytes per round: ``rclpy.serialization.serialize_message`` length (CDR, as DDS carries
+it, without RTPS headers and fragmentation) of every update of the round plus the
+global model once (``bytes_per_round``); DDS delivers the global to each matched reader,
+every WMS being one, so ``bytes_delivered_per_round`` counts it once per client.
+
+Server CPU per round: utime + stime of the server process (``/proc/<pid>/stat``, all its
+threads, resolution 1 / CLK_TCK s; psutil is not in requirements.txt) between the moments
+every client had the announcement of the first measured round and of the round after the
+last, over the rounds; beside it the same from ``/proc/<pid>/task/*/schedstat`` (ns), and
+the wall time per round over the same window. That window is whole rounds: the bench
+building the updates, the transfers, the server's 20 Hz timer and its wait for the
+readers' acknowledgements of the global before the next announcement.
+
+Round 0 is a warm-up (discovery, first-use allocations) and not counted. Every measured
+round must aggregate all M-bar updates (the global's ``sample_count`` tells how many it
+averaged) and every client must accept every global, or the bench fails.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+import signal
+import statistics
+import subprocess
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from wms_tools import workspace
+
+NETWORKS = ((3, 3), (30, 10))
+"""(warehouses, M-bar): the paper's network with every warehouse selected (the server's
+default M-bar 3, as in ./wms demo), and one ten times larger selecting a third of them
+(not all: NOTES["m_bar"])"""
+N_ROBOTS, OBSERVATION, INIT_SEED = 10, "paper", 0
+AGENT_SEEDS = 3
+SAMPLES_PER_UPDATE = 256
+"""sample_count of every update: one PPO rollout (PPOConfig.rollout_steps) per round"""
+WAIT_S = 60.0
+"""longest wait for any one step (server start-up, discovery, a round)"""
+DEADLINE_S = 30.0
+"""the rounds' deadline: far beyond a round here, so no update is dropped as late"""
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a live process, in seconds (every thread's)."""
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    # fields after the command name, which is in parentheses and may hold spaces
+    fields = stat[stat.rindex(")") + 2:].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _runtime_s(pid: int) -> float:
+    """Time on CPU of a live process's threads, from /proc/<pid>/task/*/schedstat (ns
+    resolution; a thread that ended is no longer counted, and the server's threads live
+    as long as it does)."""
+    total = 0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            total += int((task / "schedstat").read_text().split()[0])
+        except (OSError, IndexError, ValueError):
+            pass  # the thread ended while we read
+    return total / 1e9
+
+
+def _quantile(xs: list[float], q: float) -> float:
+    """Linear interpolation between order statistics (numpy's default)."""
+    s = sorted(xs)
+    at = q * (len(s) - 1)
+    lo = int(at)
+    hi = min(lo + 1, len(s) - 1)
+    return s[lo] + (s[hi] - s[lo]) * (at - lo)
+
+
+class _Client:
+    """One emulated WMS: its participant, writer, readers and what it has received."""
+
+    def __init__(self, m: int, key, agent, server_key, domain_id: int, cond):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from wms_msgs.msg import FedRound
+        from wms_msgs.msg import ModelWeights as ModelWeightsMsg
+
+        from fed_server.validation import default_max_bytes
+        from fed_server.weights import Architecture
+        from wms_tools import qos
+
+        self.m, self.key, self.agent, self.server_key = m, key, agent, server_key
+        self.arch = Architecture.of_agent(agent)
+        self.max_bytes = default_max_bytes(self.arch)
+        self.cond = cond
+        self.announcements: dict = {}     # round -> RoundAnnouncement
+        self.checked: dict[int, float] = {}  # global version -> perf_counter when accepted
+        self.check_s: dict[int, float] = {}  # global version -> CPU s converting + checking
+        self.messages: dict = {}          # global version -> the message (for its size)
+        self.refused: list[str] = []
+        self.version: int | None = None
+        self.ctx = Context()
+        self.ctx.init(domain_id=domain_id)
+        self.node = rclpy.create_node(f"bench_wms_{m}", context=self.ctx)
+        self.pub = self.node.create_publisher(ModelWeightsMsg, "/fed/local_weights",
+                                              qos.FED_UPDATES)
+        self.node.create_subscription(FedRound, "/fed/round", self.on_round, qos.LATCHED)
+        self.node.create_subscription(ModelWeightsMsg, "/fed/global_weights", self.on_global,
+                                      qos.LATCHED)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self.stopping = False
+        self.thread = threading.Thread(target=self.spin, name=f"bench_wms_{m}", daemon=True)
+        self.thread.start()
+
+    def spin(self) -> None:
+        # a flag rather than executor.shutdown() from another thread, which frees the
+        # executor's guard condition while spin_once may be waiting on it
+        while not self.stopping and self.ctx.ok():
+            self.executor.spin_once(timeout_sec=0.1)
+
+    def on_round(self, msg) -> None:
+        from wms_tools.ros_fed import msg_to_round
+
+        ann = msg_to_round(msg)
+        with self.cond:
+            self.announcements[ann.round] = ann
+            self.cond.notify_all()
+
+    def on_global(self, msg) -> None:
+        from fed_server.client import check_global
+        from wms_tools.ros_fed import msg_to_weights
+
+        # this thread's CPU time: the clients' threads share the process's cores and GIL,
+        # so their wall times overlap
+        cpu = time.thread_time()
+        try:
+            weights = msg_to_weights(msg, self.max_bytes)
+        except ValueError as e:
+            code = f"conversion: {e}"
+        else:
+            floor = 0 if self.version is None else self.version + 1
+            rejection = check_global(weights, self.arch, self.server_key, min_round=floor)
+            code = None if rejection is None else rejection.code
+        done, cpu = time.perf_counter(), time.thread_time() - cpu
+        with self.cond:
+            if code is not None:
+                self.refused.append(code)
+            else:
+                self.version = weights.round
+                self.checked[weights.round] = done
+                self.check_s[weights.round] = cpu
+                self.messages = {weights.round: msg}  # only the newest: they are 300 kB
+            self.cond.notify_all()
+
+    def update_message(self, round_: int):
+        from fed_server.client import make_update
+        from wms_tools.ros_fed import weights_to_msg
+
+        u = make_update(self.agent, self.m, round_, SAMPLES_PER_UPDATE, self.key)
+        return weights_to_msg(u, time.time())
+
+    def close(self) -> None:
+        import rclpy
+
+        self.stopping = True
+        self.thread.join(timeout=5)
+        self.executor.shutdown(timeout_sec=1)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+def _make_keys(directory: Path, warehouses: list[int]):
+    """The server's key and allow-list files in ``directory``; the clients' keys in memory
+    (the server reads only its own key and the allow-list)."""
+    from fed_server.signing import ALLOW_LIST_FILE, AllowList, SigningKey, save_allow_list, save_key
+    from fed_server.weights import SERVER_SENDER, warehouse_sender
+
+    server = SigningKey.generate(SERVER_SENDER)
+    save_key(server, directory)
+    clients = {m: SigningKey.generate(warehouse_sender(m)) for m in warehouses}
+    save_allow_list(AllowList([k.public for k in clients.values()]), directory / ALLOW_LIST_FILE)
+    return server.public, clients
+
+
+def _agents(warehouses: list[int]) -> dict:
+    """A PPO agent of the paper's architecture per warehouse: AGENT_SEEDS distinct ones,
+    shared round-robin (the server's work does not depend on the values, and building 30
+    agents would add seconds to every run)."""
+    import torch
+
+    from wms_scheduler.observation import observation_size
+    from wms_scheduler.ppo import PPO, PPOConfig
+    from wms_scheduler.view import N_ACTIONS
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the WMS nodes and the server build theirs
+    try:
+        distinct = [PPO(observation_size(OBSERVATION, N_ROBOTS), [N_ACTIONS] * N_ROBOTS,
+                        PPOConfig(seed=seed)) for seed in range(1, AGENT_SEEDS + 1)]
+        return {m: distinct[i % AGENT_SEEDS] for i, m in enumerate(warehouses)}
+    finally:
+        torch.set_num_threads(threads)
+
+
+def server_command(warehouses: list[int], m_bar: int, keys_dir: Path) -> list[str]:
+    ids = ",".join(str(m) for m in warehouses)
+    params = {"warehouses": f"[{ids}]", "fed.m_bar": m_bar, "keys_dir": keys_dir,
+              "fed.deadline_s": DEADLINE_S, "n_robots": N_ROBOTS, "observation": OBSERVATION,
+              "init_seed": INIT_SEED}
+    cmd = [str(workspace.ROOT / "wms"), "run", "fed_wms", "fed_server", "--ros-args"]
+    for k, v in params.items():
+        cmd += ["-p", f"{k}:={v}"]
+    return cmd
+
+
+NOTES = {
+    "latency": "t1 - t0: t0 just before the last selected client's update is published, t1 "
+               "when the last client (every one, selected or not) has converted and checked "
+               "(fed_server.client.check_global: digest, the server's signature, version, "
+               "architecture, finite) the global of that round; median and p90 over the "
+               "measured rounds (round 0, a warm-up, not counted). It includes the wait for "
+               "the server's next 50 ms timer tick, which closes the round (0 to 50 ms: the "
+               "clients send after a random pause, so at a random phase of the timer)",
+    "bytes": "rclpy serialize_message lengths (the CDR payload, without RTPS headers): "
+             "bytes_per_round = the M-bar updates + the global once; bytes_delivered_per_round "
+             "counts the global once per client, as DDS sends a copy to each matched reader "
+             "and every WMS is one",
+    "server_cpu": "fed_server process, all threads, over whole measured rounds (from every "
+                  "client holding one announcement to every client holding the one after the "
+                  "last round), divided by the rounds: cpu_s_per_round from utime + stime of "
+                  "/proc/<pid>/stat (1/clk_tck s resolution), cpu_s_per_round_schedstat from "
+                  "/proc/<pid>/task/*/schedstat (ns); wall_s_per_round is the window's length "
+                  "over the rounds, which includes the bench building the updates "
+                  "(build_updates_s_per_round), the transfers, the server's 20 Hz timer and "
+                  "its wait for the acknowledgements of the global",
+    "clients": "the clients are emulated in the bench process (each its own rclpy context, so "
+               "its own DDS participant): their checks of the global share that process's "
+               "cores and GIL where real WMSs would check in parallel; their CPU time is "
+               "client_check_cpu_s_per_round (all clients), in the latency, not in the "
+               "server's CPU",
+    "m_bar": "the 30-warehouse network selects 10 per round: the server's reader of "
+             "/fed/local_weights keeps the last server_update_queue_depth (10) samples of "
+             "all writers together, so more updates arriving at once than it has taken are "
+             "lost (M-bar 30 loses about half; --fed-networks 30:30 shows it)",
+}
+
+
+def bench_network(n_warehouses: int, m_bar: int, rounds: int, domain_id: int, seed: int = 0,
+                  log: Callable[[str], None] = lambda _: None, warmup: int = 1) -> dict:
+    """One network: ``warmup`` + ``rounds`` rounds between the real server and
+    ``n_warehouses`` emulated WMSs; the measurements of the ``rounds`` last ones."""
+    from rclpy.serialization import serialize_message
+
+    from fed_server.node import TICK_S
+    from fed_server.weights import Architecture
+    from wms_tools import qos
+
+    pause = random.Random(seed)
+    warehouses = list(range(1, n_warehouses + 1))
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # the clients' participants
+    env = workspace.runtime_env()
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    tmp = Path(tempfile.mkdtemp(prefix="wms-bench-fed-"))
+    server_log = tmp / "fed_server.log"
+    cond = threading.Condition()
+    clients: list[_Client] = []
+    proc = None
+
+    def log_tail() -> str:
+        return server_log.read_text(errors="replace")[-3000:] if server_log.exists() else ""
+
+    def wait(predicate, what: str) -> float:
+        """Until predicate() holds (checked under the lock); the perf_counter time then."""
+        end = time.monotonic() + WAIT_S
+        with cond:
+            while not predicate() and proc.poll() is None and time.monotonic() < end:
+                cond.wait(timeout=0.5)
+            if predicate():
+                return time.perf_counter()
+        dead = "" if proc.poll() is None else f" (server exit {proc.poll()})"
+        raise RuntimeError(f"fed bench, {n_warehouses} warehouses: no {what} within "
+                           f"{WAIT_S:.0f} s{dead}; server log: {log_tail()!r}")
+
+    try:
+        server_key, keys = _make_keys(tmp / "keys", warehouses)
+        start = time.perf_counter()
+        # the server first: its start-up (torch import) overlaps building the clients
+        with open(server_log, "wb") as out:
+            proc = subprocess.Popen(server_command(warehouses, m_bar, tmp / "keys"), env=env,
+                                    stdout=out, stderr=subprocess.STDOUT, cwd=workspace.ROOT)
+        log(f"fed, {n_warehouses} warehouses (M-bar {m_bar}): server pid {proc.pid}, "
+            f"ROS_DOMAIN_ID={domain_id}")
+        agents = _agents(warehouses)
+        arch = Architecture.of_agent(agents[1])
+        clients = [_Client(m, keys[m], agents[m], server_key, domain_id, cond)
+                   for m in warehouses]
+        wait(lambda: all(0 in c.checked for c in clients), "initial global at every client")
+        wait(lambda: all(c.pub.get_subscription_count() >= 1 for c in clients),
+             "server subscribed to every client's updates")
+        ready_s = time.perf_counter() - start
+        cpu_startup = _cpu_s(proc.pid)
+
+        per_round, marks = [], {}
+        for r in range(warmup + rounds + 1):
+            t_ann = wait(lambda r=r: all(r in c.announcements for c in clients),
+                         f"announcement of round {r} at every client")
+            if r >= warmup:  # the window: whole measured rounds
+                marks[r] = (t_ann, _cpu_s(proc.pid), _runtime_s(proc.pid))
+            if r == warmup + rounds:
+                break
+            ann = clients[0].announcements[r]
+            selected = [c for c in clients if c.m in ann.selected]
+            build = time.perf_counter()
+            msgs = [c.update_message(r) for c in selected]
+            update_bytes = [len(serialize_message(msg)) for msg in msgs]
+            build_s = time.perf_counter() - build
+            time.sleep(pause.uniform(0.0, TICK_S))
+            first = time.perf_counter()
+            for c, msg in zip(selected[:-1], msgs[:-1]):
+                c.pub.publish(msg)
+            t0 = time.perf_counter()
+            selected[-1].pub.publish(msgs[-1])
+            try:
+                wait(lambda v=r + 1: all(v in c.checked for c in clients),
+                     f"global version {r + 1} at every client")
+            finally:
+                averaged = clients[0].messages.get(r + 1)
+                if averaged is not None and averaged.sample_count != \
+                        len(selected) * SAMPLES_PER_UPDATE:
+                    # lost on the way: no rejection is logged, the round ends at its deadline
+                    hint = (f"; M-bar {m_bar} > depth {qos.FED_UPDATES.depth} of the server's "
+                            "keep-last reader of /fed/local_weights (wms_tools/qos.py)"
+                            if m_bar > qos.FED_UPDATES.depth else "")
+                    raise RuntimeError(
+                        f"fed bench, {n_warehouses} warehouses: round {r} averaged "
+                        f"{averaged.sample_count // SAMPLES_PER_UPDATE} of {len(selected)} "
+                        f"updates{hint}; server log: {log_tail()!r}")
+            with cond:
+                done = [c.checked[r + 1] for c in clients]
+                check_cpu = sum(c.check_s[r + 1] for c in clients)
+                g = clients[0].messages[r + 1]
+            global_bytes = len(serialize_message(g))
+            if r < warmup:
+                continue
+            per_round.append({
+                "round": r, "selected": len(selected),
+                "aggregated_updates": g.sample_count // SAMPLES_PER_UPDATE,
+                "latency_s": max(done) - t0,
+                "first_client_s": min(done) - t0,
+                "publish_spread_s": t0 - first,
+                "client_check_cpu_s": check_cpu,
+                "build_updates_s": build_s,
+                "update_bytes": update_bytes,
+                "update_data_bytes": [4 * len(msg.data) for msg in msgs],
+                "global_bytes": global_bytes,
+                "global_data_bytes": 4 * len(g.data),
+                "bytes_per_round": sum(update_bytes) + global_bytes,
+                "bytes_delivered_per_round": sum(update_bytes) + len(clients) * global_bytes,
+            })
+        (w0, c0, s0), (w1, c1, s1) = marks[warmup], marks[warmup + rounds]
+        with cond:
+            refused = sorted(code for c in clients for code in c.refused)
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGINT)  # rclpy shuts the node down: exit 0
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for c in clients:
+            c.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+    if proc.returncode not in (0, -signal.SIGINT):
+        raise RuntimeError(f"fed bench: fed_server ended with exit {proc.returncode}")
+
+    lat = [x["latency_s"] for x in per_round]
+    sizes = per_round[0]
+    return {
+        "params": {"warehouses": n_warehouses, "m_bar": m_bar, "rounds": rounds,
+                   "warmup_rounds": warmup, "aggregation": "mean", "signed": True,
+                   "n_robots": N_ROBOTS, "observation": OBSERVATION,
+                   "architecture_id": arch.id, "model_floats": arch.size,
+                   "samples_per_update": SAMPLES_PER_UPDATE, "deadline_s": DEADLINE_S,
+                   "server_tick_s": TICK_S, "seed": seed,
+                   "ros_domain_id": domain_id, "rmw": env.get("RMW_IMPLEMENTATION"),
+                   "server_update_queue_depth": qos.FED_UPDATES.depth,
+                   "participants": f"the server process + {n_warehouses} client participants "
+                                   "in the bench process (one rclpy context each)"},
+        "latency_s": {"median": statistics.median(lat), "p90": _quantile(lat, 0.9),
+                      "min": min(lat), "max": max(lat)},
+        "bytes_per_round": sizes["bytes_per_round"],
+        "bytes_delivered_per_round": sizes["bytes_delivered_per_round"],
+        "update_bytes": max(sizes["update_bytes"]),
+        "update_data_bytes": max(sizes["update_data_bytes"]),
+        "global_bytes": sizes["global_bytes"],
+        "global_data_bytes": sizes["global_data_bytes"],
+        "server": {"cpu_s_per_round": (c1 - c0) / rounds,
+                   "cpu_s_per_round_schedstat": (s1 - s0) / rounds,
+                   "wall_s_per_round": (w1 - w0) / rounds,
+                   "cpu_utilisation": (s1 - s0) / (w1 - w0),
+                   "cpu_s_startup": cpu_startup,
+                   "clk_tck": os.sysconf("SC_CLK_TCK")},
+        "client_check_cpu_s_per_round": statistics.mean(x["client_check_cpu_s"]
+                                                        for x in per_round),
+        "build_updates_s_per_round": statistics.mean(x["build_updates_s"] for x in per_round),
+        "ready_s": ready_s,
+        "refused_globals": refused,
+        "rounds_detail": per_round,
+    }
+
+
+def compare(rounds: int, domain_id: int, seed: int = 0,
+            log: Callable[[str], None] = lambda _: None, networks=NETWORKS) -> dict:
+    """Every network, one after another, each on its own domain id (domain_id + index)."""
+    out = {"notes": NOTES, "networks": []}
+    for i, (n, m_bar) in enumerate(networks):
+        out["networks"].append(bench_network(n, m_bar, rounds, (domain_id + i) % 233,
+                                             seed, log))
+    return out
