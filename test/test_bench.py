@@ -239,7 +239,7 @@ def test_fed_section(quick):
     assert {"latency", "bytes", "server_cpu", "clients", "m_bar"} <= set(f["notes"])
     nets = f["networks"]
     assert [(n["params"]["warehouses"], n["params"]["m_bar"]) for n in nets] == \
-        [(3, 3), (30, 10)]
+        [(3, 3), (30, 30)]
     assert len({n["params"]["ros_domain_id"] for n in nets}) == len(nets)
     for n in nets:
         p = n["params"]

@@ -71,7 +71,7 @@ from pathlib import Path
 
 from wms_tools import workspace
 
-NETWORKS = ((3, 3), (30, 10))
+NETWORKS = ((3, 3), (30, 30))
 """(warehouses, M-bar): the paper's network with every warehouse selected (the server's
 default M-bar 3, as in ./wms demo), and one ten times larger selecting a third of them
 (not all: NOTES["m_bar"])"""

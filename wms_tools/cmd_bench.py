@@ -391,7 +391,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--fed-rounds", type=int, help="fed: measured rounds per network, after "
                    "one warm-up round (default 10, quick 3)")
     p.add_argument("--fed-networks", metavar="M:MBAR,...", help="fed: the networks, as "
-                   "warehouses:M-bar pairs (default 3:3,30:10)")
+                   "warehouses:M-bar pairs (default 3:3,30:30)")
     p.add_argument("--domain-id", type=int, help="ros, fed: ROS_DOMAIN_ID of the bench's "
                    "graph (default 30 + pid %% 60); fed's networks take it and the next ones")
     return p

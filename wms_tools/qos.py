@@ -14,7 +14,9 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                      reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
-#: /fed/local_weights: reliable; a few rounds' worth may queue while the server is busy.
-FED_UPDATES = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+#: /fed/local_weights: reliable. On a keyless topic a reader's KEEP_LAST depth is shared by
+#: all writers, so it must hold every warehouse's update of a round arriving at once (with
+#: depth 10, 30 warehouses lost half their updates silently: ./wms bench --only fed).
+FED_UPDATES = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=256,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
