@@ -101,6 +101,10 @@ def test_one_agent_acts_on_any_fleet_size_and_its_weights_load_across_fleets():
     assert len(archs) == 1   # same id, tensor names and shapes: FedAvg takes them
     # the agent made for 6 robots acts on every fleet
     six = agents[6]
+    assert all(six.fits(observation_size("per_robot", k), k) for k in (1, 6, 14))
+    assert not six.fits(observation_size("rich", 6), 6)
+    mlp = PPO(observation_size("per_robot", 6), [3] * 6, dataclasses.replace(SMALL, network="mlp"))
+    assert mlp.fits(G + 6 * F, 6) and not mlp.fits(G + 10 * F, 10)
     for cfg in MIXED:
         env = _busy_env(cfg, 4, seed=1, slots=10)
         obs, mask = encode("per_robot", env.view, env.engine.layout), action_mask(env.view)
@@ -196,6 +200,10 @@ def test_warehouses_of_6_10_and_14_robots_federate():
     rms = [ln.agent.obs_rms for ln in trainer.learners.values()]
     assert {r.block_rms.mean.shape for r in rms} == {(F,)}
     assert not np.array_equal(rms[0].block_rms.mean, rms[2].block_rms.mean)
+    # what still keeps warehouses apart: another architecture (here hidden sizes)
+    other = _learners(dataclasses.replace(SMALL, hidden=(16,)))[2]
+    with pytest.raises(ValueError, match="one architecture"):
+        FederatedTrainer([_learners(SMALL)[0], other], FedConfig(m_bar=1), init_seed=0)
 
 
 def test_the_train_command_takes_the_network_and_refuses_a_fleet_sized_observation():

@@ -11,6 +11,9 @@ The same round as over ROS (fed_server/node.py and the WMS node in learn mode):
   load the global model and train on. Observation normalisers, reward scales and
   optimizer moments stay local (DESIGN section 2).
 
+With the per_robot network (PPOConfig.network) no weight's shape depends on the fleet
+size, so warehouses of different fleets federate (config/mixed_fleets.yaml).
+
 The in-process server needs no signatures (allow_list None: digests are still checked);
 over ROS every update is signed.
 """
@@ -43,7 +46,8 @@ class FederatedTrainer:
             if Architecture.of_agent(ln.agent) != arch:
                 raise ValueError(f"{ln.config.name}: agent {ln.agent.architecture_id} differs "
                                  f"from {arch.id}: warehouses federate only with one "
-                                 "architecture (same fleet size and observation)")
+                                 "architecture (same network, observation and hidden sizes; "
+                                 "the mlp network also the same fleet size)")
         init = initial_weights(learners[0].agent, init_seed)
         self.core = FedServerCore(self.learners, arch, config, initial_weights=init)
         for ln in learners:

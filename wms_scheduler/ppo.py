@@ -294,6 +294,13 @@ class PPO:
                     f"choices={self.net.width}:h={hidden}")
         return f"ppo-mlp-v1:obs={self.obs_dim}:nvec={','.join(map(str, self.nvec))}:h={hidden}"
 
+    def fits(self, obs_dim: int, dims: int) -> bool:
+        """Whether this agent acts on observations of obs_dim values with `dims` action
+        dimensions (robots): mlp only on its own, per_robot on any K."""
+        if self.config.network == "per_robot":
+            return obs_dim == self.net.n_global + self.net.n_robot * dims
+        return obs_dim == self.obs_dim and dims == len(self.nvec)
+
     def full_mask(self, n: int, dims: int | None = None) -> np.ndarray:
         """Everything allowed, (n, dims, width); dims: per_robot's K (default len(nvec))."""
         valid = self.net.valid.numpy()
