@@ -54,4 +54,10 @@ def test_the_numbers_are_finite_and_plausible(quick):
             assert z[0][0] < 0.5
     # every FL setting of the ablation was trained and evaluated
     assert {(r["omega"], r["m_bar"]) for r in results["ablation"]} >= {(1, 3), (1, 1)}
-    assert len(results["verdict"]) == len(names) + 1
+    mixed = results["per_robot"]["mixed_fleets"]
+    assert sorted(mixed["fleets"].values()) == [6, 10, 14]
+    for name in mixed["fleets"]:
+        for policy in ("fl", "dl", "fcfs_fastest", "nearest"):
+            assert math.isfinite(mixed["evaluation"][policy][name]["mean"])
+    assert set(results["per_robot"]["paper_fl"]["fl"]) == set(names)
+    assert len(results["verdict"]) == len(names) + 1 + len(mixed["fleets"])

@@ -133,6 +133,12 @@ def verdict(results: dict) -> list[str]:
     total = len(results["warehouses"]) * len(grid["rates_per_min"]) ** 2
     lines.append(f"Off the training rates (Figs 7-8): FL's queue below DL's at {wins} of "
                  f"{total} grid points.")
+    mixed = results["per_robot"]["mixed_fleets"]["evaluation"]
+    for name in mixed["fl"]:
+        fl, dl = mixed["fl"][name], mixed["dl"][name]
+        lines.append(f"Mixed fleets, {name}: per-robot FL {_pm(fl)} vs DL {_pm(dl)} "
+                     f"({'intervals overlap' if _overlap(fl, dl) else 'intervals apart'}); "
+                     f"nearest {_pm(mixed['nearest'][name])}.")
     return lines
 
 
@@ -169,6 +175,25 @@ def markdown(results: dict) -> str:
     for row in results["ablation"]:
         out.append(f"| {row['omega']} | {row['m_bar']} | {row['seeds']} | "
                    + " | ".join(_pm(row["queue"][n]) for n in results["warehouses"]) + " |")
+    pr = results["per_robot"]
+    mixed = pr["mixed_fleets"]
+    out += ["", "## Past the paper: one model for any fleet size", "",
+            "A per-robot agent (`--network per_robot --observation per_robot`: weights shared "
+            "over robots, so its shapes do not depend on the fleet size) on "
+            "config/mixed_fleets.yaml, whose warehouses federate although their fleets differ; "
+            f"{plan['per_robot_seeds']} seeds.", "",
+            "| warehouse | robots | rho | FL per-robot | DL per-robot | fcfs_fastest | nearest |",
+            "|---|---|---|---|---|---|---|"]
+    for name, k in mixed["fleets"].items():
+        e = mixed["evaluation"]
+        out.append(f"| {name} | {k} | {mixed['theory'][name]['rho']:.3f} | {_pm(e['fl'][name])} "
+                   f"| {_pm(e['dl'][name])} | {_pm(e['fcfs_fastest'][name])} "
+                   f"| {_pm(e['nearest'][name])} |")
+    out += ["", "On the paper's warehouses, the per-robot model federated beside the paper's "
+            "fixed-size model (FL):", "",
+            "| warehouse | FL per-robot | FL fixed-size (MLP) |", "|---|---|---|"]
+    for name in results["warehouses"]:
+        out.append(f"| {name} | {_pm(pr['paper_fl']['fl'][name])} | {_pm(ev['fl'][name])} |")
     out += ["", "## What the evidence says", "", *(f"- {v}" for v in results["verdict"]), "",
             "## Figures", "", *(f"- `{f}`: {c}" for f, c in results["figures"].items()), ""]
     return "\n".join(out)

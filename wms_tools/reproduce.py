@@ -40,16 +40,20 @@ class Plan:
     grid_episodes: int = 4
     ablation: tuple = ((4, 3), (1, 1), (1, 2))   # (Omega, M-bar) besides the main one
     ablation_seeds: int = 2
+    per_robot_seeds: int = 3   # the shared-weights agent: mixed fleets, and paper beside MLP
 
 
 QUICK = Plan(seeds=2, updates=6, envs=2, rollout_steps=256, eval_episodes=6, grid_episodes=1,
-             ablation=((2, 3), (1, 1)), ablation_seeds=1)
+             ablation=((2, 3), (1, 1)), ablation_seeds=1, per_robot_seeds=1)
+
+MIXED = "mixed_fleets"   # config/mixed_fleets.yaml: 6, 10 and 14 robots
 
 
 def train_job(preset: str, mode: str, seed: int, plan: Plan, omega: int, m_bar: int,
-              out: Path) -> dict:
+              out: Path, network: str = "mlp") -> dict:
     """One training run of all warehouses (a separate process): saves the checkpoints
-    under `out` and returns the per-episode logs."""
+    under `out` and returns the per-episode logs. network "per_robot" observes
+    "per_robot" too (weights shared over robots: any fleet size)."""
     import torch
 
     from fed_server.rounds import FedConfig
@@ -60,8 +64,10 @@ def train_job(preset: str, mode: str, seed: int, plan: Plan, omega: int, m_bar: 
     torch.set_num_threads(1)
     start = time.monotonic()
     ppo = PPOConfig(seed=seed, rollout_steps=plan.rollout_steps,
-                    learning_rate=plan.learning_rate)
-    learners = [WarehouseLearner.create(c, plan.envs, seed, ppo) for c in load_preset(preset)]
+                    learning_rate=plan.learning_rate, network=network)
+    observation = "per_robot" if network == "per_robot" else "paper"
+    learners = [WarehouseLearner.create(c, plan.envs, seed, ppo, observation)
+                for c in load_preset(preset)]
     if mode == "fl":
         fed = FederatedTrainer(learners, FedConfig(m_bar=m_bar, local_epochs=omega, seed=seed),
                                init_seed=seed)
@@ -73,7 +79,8 @@ def train_job(preset: str, mode: str, seed: int, plan: Plan, omega: int, m_bar: 
                 ln.rollout_and_update()
     for ln in learners:
         ln.save(out / ln.config.name / "checkpoint.pt")
-    return {"mode": mode, "seed": seed, "omega": omega, "m_bar": m_bar, "dir": str(out),
+    return {"preset": preset, "network": network, "mode": mode, "seed": seed, "omega": omega,
+            "m_bar": m_bar, "dir": str(out),
             "wall_s": time.monotonic() - start,
             "logs": {ln.config.name: _windows(ln, plan.envs) for ln in learners}}
 
@@ -95,15 +102,19 @@ def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
     # training processes made the evaluation 30x slower
     torch.set_num_threads(1)
     started = time.monotonic()
-    jobs = [("dl", s, plan.omega, plan.m_bar) for s in range(plan.seeds)]
-    jobs += [("fl", s, plan.omega, plan.m_bar) for s in range(plan.seeds)]
-    jobs += [("fl", s, om, mb) for om, mb in plan.ablation for s in range(plan.ablation_seeds)]
+    om, mb = plan.omega, plan.m_bar
+    jobs = [(preset, "mlp", mode, s, om, mb) for mode in ("dl", "fl") for s in range(plan.seeds)]
+    jobs += [(preset, "mlp", "fl", s, o, m) for o, m in plan.ablation
+             for s in range(plan.ablation_seeds)]
+    jobs += [(MIXED, "per_robot", mode, s, om, mb) for mode in ("dl", "fl")
+             for s in range(plan.per_robot_seeds)]
+    jobs += [(preset, "per_robot", "fl", s, om, mb) for s in range(plan.per_robot_seeds)]
     done = []
     workers = min(len(jobs), max(1, len(os.sched_getaffinity(0))))
     with ProcessPoolExecutor(workers) as pool:
-        futures = [pool.submit(train_job, preset, mode, s, plan, om, mb,
-                               out / "models" / f"{mode}_omega{om}_mbar{mb}_seed{s}")
-                   for mode, s, om, mb in jobs]
+        futures = [pool.submit(train_job, pre, mode, s, plan, o, m, out / "models" /
+                               f"{pre}_{net}_{mode}_omega{o}_mbar{m}_seed{s}", net)
+                   for pre, net, mode, s, o, m in jobs]
         for f in as_completed(futures):
             done.append(f.result())
             if progress:
@@ -113,11 +124,13 @@ def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
     results = {"preset": preset, "plan": dataclasses.asdict(plan), "commit": _commit(),
                "train_wall_s": train_s, "warehouses": [c.name for c in configs],
                "theory": {c.name: _theory(c) for c in configs}}
-    main = [j for j in done if (j["omega"], j["m_bar"]) == (plan.omega, plan.m_bar)]
+    paper = [j for j in done if j["preset"] == preset and j["network"] == "mlp"]
+    main = [j for j in paper if (j["omega"], j["m_bar"]) == (plan.omega, plan.m_bar)]
     results["curves"] = _curves(main, configs)
     results["evaluation"] = _evaluate_all(main, configs, plan)
-    results["ablation"] = _ablation(done, configs, plan)
+    results["ablation"] = _ablation(paper, configs, plan)
     results["grid"] = _grid(main, configs, plan)
+    results["per_robot"] = _per_robot(done, preset, configs, plan)
     results["wall_s"] = time.monotonic() - started
     return results
 
@@ -164,15 +177,20 @@ def _policy_queues(dirs: list[str], configs, episodes: int) -> list[list[float]]
     return per_run
 
 
-def _evaluate_all(jobs: list[dict], configs, plan: Plan) -> dict:
-    from wms_scheduler.evaluation import evaluate, resolve_policies
-
+def _evaluate_modes(jobs: list[dict], configs, plan: Plan, modes=("fl", "dl")) -> dict:
     out = {}
-    for mode in ("fl", "dl"):
+    for mode in modes:
         runs = _policy_queues([j["dir"] for j in jobs if j["mode"] == mode], configs,
                               plan.eval_episodes)
         out[mode] = {c.name: dict(zip(("mean", "ci95"), mean_ci([r[i] for r in runs])),
                                   seeds=[r[i] for r in runs]) for i, c in enumerate(configs)}
+    return out
+
+
+def _evaluate_all(jobs: list[dict], configs, plan: Plan) -> dict:
+    from wms_scheduler.evaluation import evaluate, resolve_policies
+
+    out = _evaluate_modes(jobs, configs, plan)
     for name in ("fcfs_fastest", "nearest"):
         pols, _ = resolve_policies(name, configs)
         ev = evaluate(configs, pols, episodes=plan.eval_episodes)
@@ -180,6 +198,17 @@ def _evaluate_all(jobs: list[dict], configs, plan: Plan) -> dict:
                               "ci95": e.estimates["mean_queue"].half_width}
                      for c, e in zip(configs, ev)}
     return out
+
+
+def _per_robot(jobs: list[dict], preset: str, configs, plan: Plan) -> dict:
+    """The shared-weights agent: FL and DL on the mixed fleets, FL on the paper's."""
+    mixed_cfgs = load_preset(MIXED)
+    mixed = [j for j in jobs if j["preset"] == MIXED]
+    paper = [j for j in jobs if j["preset"] == preset and j["network"] == "per_robot"]
+    return {"mixed_fleets": {"fleets": {c.name: c.n_robots for c in mixed_cfgs},
+                             "theory": {c.name: _theory(c) for c in mixed_cfgs},
+                             "evaluation": _evaluate_all(mixed, mixed_cfgs, plan)},
+            "paper_fl": _evaluate_modes(paper, configs, plan, ("fl",))}
 
 
 def _ablation(jobs: list[dict], configs, plan: Plan) -> list[dict]:
