@@ -5,6 +5,8 @@
 warehouse trains --local-epochs PPO updates, --m-bar selected ones send their weights,
 the server aggregates (--aggregation) and the selected load the global model. In <out>/
 also fed_rounds.csv (one row per round) and fed_server.pt (the server's checkpoint).
+--network per_robot --observation per_robot: one model for every fleet size (weights
+shared over robots), so warehouses of different fleets federate (preset mixed_fleets).
 Per warehouse, in <out>/warehouse_<m>/: log.csv (one row per episode: reward, mean queue,
 steps), checkpoint.pt (agent, optimizer, normaliser, RNG and environment state: resume
 with --resume), and in <out>/: training.png (reward and queue against episodes) and
