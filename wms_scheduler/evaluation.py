@@ -238,7 +238,7 @@ def resolve_policies(spec: str, configs: Sequence[WarehouseConfig], seed: int = 
         trained = state.get("config")
         trained_on = trained.name if isinstance(trained, WarehouseConfig) else None
         need = observation_size(observation, cfg.n_robots)
-        if agent.obs_dim != need or len(agent.nvec) != cfg.n_robots:
+        if not agent.fits(need, cfg.n_robots):
             raise ConfigError(
                 f"checkpoint {str(f)!r}: trained on {trained_on or '?'} with "
                 f"{len(agent.nvec)} robots (observation {observation!r}, {agent.obs_dim} "

@@ -24,7 +24,7 @@ from .observation import encode, observation_size
 from .policies import Policy
 from .ppo import PPO, PPOConfig
 from .reward import RewardConfig
-from .view import N_ACTIONS, SlotView
+from .view import SlotView
 
 #: evaluation seeds start here; training seeds stay far below it
 EVAL_SEED_BASE = 1_000_000
@@ -134,11 +134,11 @@ def load_agent_for(path: Path, cfg: WarehouseConfig) -> tuple[PPO, str]:
     ValueError with one line if the file is missing, damaged or of another shape."""
     agent, state = load_agent(path)
     observation = state.get("observation", "paper")
-    want = (observation_size(observation, cfg.n_robots), [N_ACTIONS] * cfg.n_robots)
-    if (agent.obs_dim, agent.nvec) != want:
+    need = observation_size(observation, cfg.n_robots)
+    if not agent.fits(need, cfg.n_robots):
         raise ValueError(f"checkpoint {str(path)!r}: agent {agent.architecture_id} does not fit "
                          f"{cfg.name} ({cfg.n_robots} robots, {observation} observation of "
-                         f"{want[0]} values)")
+                         f"{need} values)")
     return agent, observation
 
 
