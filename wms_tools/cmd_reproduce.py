@@ -35,7 +35,7 @@ def parser() -> argparse.ArgumentParser:
                                 epilog=__doc__)
     p.add_argument("--quick", action="store_true", help="fewer seeds, updates and episodes")
     p.add_argument("--seeds", type=int, help="training seeds (default 5; --quick 2)")
-    p.add_argument("--updates", type=int, help="PPO updates per warehouse (default 30)")
+    p.add_argument("--updates", type=int, help="PPO updates per warehouse (default 24)")
     p.add_argument("--preset", default="paper")
     p.add_argument("--out", type=Path, help="output directory (default runs/<UTC time>)")
     return p

@@ -30,7 +30,7 @@ GRID = tuple(range(1, 7))   # lambda_I and lambda_O per minute, Figs 7-8
 @dataclasses.dataclass(frozen=True)
 class Plan:
     seeds: int = 5
-    updates: int = 30          # PPO updates per warehouse (FL: rounds x Omega)
+    updates: int = 24          # PPO updates per warehouse (FL: rounds x Omega)
     envs: int = 8              # parallel copies of each warehouse
     rollout_steps: int = 256
     learning_rate: float = 1e-3
@@ -38,9 +38,9 @@ class Plan:
     m_bar: int = 3             # FL warehouses per round
     eval_episodes: int = 30
     grid_episodes: int = 4
-    ablation: tuple = ((4, 3), (1, 1), (1, 2))   # (Omega, M-bar) besides the main one
+    ablation: tuple = ((4, 3), (1, 1))   # (Omega, M-bar) besides the main one
     ablation_seeds: int = 2
-    per_robot_seeds: int = 3   # the shared-weights agent: mixed fleets, and paper beside MLP
+    per_robot_seeds: int = 2   # the shared-weights agent: mixed fleets, and paper beside MLP
 
 
 QUICK = Plan(seeds=2, updates=6, envs=2, rollout_steps=256, eval_episodes=6, grid_episodes=1,
