@@ -1,0 +1,213 @@
+"""``./wms optimal``: the exact optimum of a small warehouse, and the heuristics beside it.
+
+The numbers come from :mod:`wms_scheduler.optimal`: the slotted MDP of one warehouse with
+exponential service, solved by relative value iteration, and every heuristic's exact
+long-run mean queue on the same chain.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from sim_warehouse.config import ConfigError, load_preset
+from wms_scheduler import optimal as opt
+from wms_scheduler.policies import HEURISTICS
+from wms_tools import workspace
+from wms_tools.cmd_analyze import _parse_rates
+
+PROG = "wms optimal"
+
+EPILOG = f"""\
+The model (wms_scheduler/optimal.py): at each slot's decision the state is (Q, busy flag
+of every robot), Q = Q_I + Q_O waiting; the action is which free robots start a task; a
+busy robot k finishes within the slot with p_k = 1 - exp(-slot_s / E[X_k]); Poisson
+arrivals follow. The cost is Q right after the decision, what `./wms evaluate` reports as
+mean_queue. Exact for service_model: exponential, where kinds, blocks and positions do not
+change service: no scheduler of the engine can beat this optimum. Q is cut at --q-max
+(arrivals beyond it dropped); at_cut and dropped_per_slot show the cut's weight.
+
+Heuristics go onto the chain by running their own code (wms_scheduler.policies) on every
+state with many splits Q_I/Q_O; one whose choice of robots depends on the split or on its
+random draws (random) is no policy of this chain and is listed without a value.
+slowest_free is a reference: never idle, tasks to the slowest free robots.
+
+JSON (--json): one object with the keys
+    preset, warehouse            the arguments ("warehouse_<m>")
+    rates_override               [LI, LO] or null
+    q_max, states                the cut and the number of states (q_max + 1) 2^K
+    slot_s, lambda_per_min       slot length [s], lambda_I + lambda_O
+    load                         arrivals per slot / sum p_k: the slotted rho
+    robots                       list of {{robot ("AGV#0"), type, speed_mps, mean_service_s,
+                                 p_done}}, fleet order
+    optimal                      {{mean_queue (exact, of the solved policy), gain_lower,
+                                 gain_upper (RVI's bracket of the optimal mean cost per slot,
+                                 drop charge included), iterations, seconds, converged,
+                                 at_cut (P(Q = q_max) at a decision), dropped_per_slot,
+                                 idle_while_waiting (P(a robot is idle while a task waits)),
+                                 utilization}}
+    policies                     list of {{name, mean_queue (null: not on the chain), gap
+                                 (mean_queue / optimum - 1), same_as_optimum (the same start
+                                 masks), at_cut, note}}, for
+                                 {', '.join(HEURISTICS)}, slowest_free
+    best_heuristic               {{name, tied (every heuristic with that mean queue), mean_queue,
+                                 gap}}: the lowest of the heuristics
+    thresholds                   list of {{busy (robots busy), robot (a free one),
+                                 starts_from_q (the optimal policy starts it iff Q >= this,
+                                 Q before the decision; null: at no Q <= q_max / 2),
+                                 monotone}}
+
+Exit status: 0 ok, 1 RVI did not converge, 2 bad usage or bad input (one line: a preset
+this MDP cannot model, e.g. route service or more than {opt.MAX_ROBOTS} robots).
+"""
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=workspace.COMMANDS["optimal"],
+                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="small", metavar="NAME_OR_PATH",
+                   help="preset name (config/<name>.yaml) or a YAML path (default: small)")
+    p.add_argument("--warehouse", type=int, metavar="M",
+                   help="warehouse M of the preset (default: its first)")
+    p.add_argument("--rates", metavar="LI,LO", help="override lambda_I,lambda_O [tasks/min]")
+    p.add_argument("--q-max", type=int, default=opt.DEFAULT_Q_MAX, metavar="N",
+                   help=f"cut of the queue Q (default {opt.DEFAULT_Q_MAX})")
+    p.add_argument("--json", action="store_true", help="print one JSON object and nothing else")
+    return p
+
+
+def _config(args):
+    cfgs = load_preset(args.preset)
+    if args.warehouse is None:
+        cfg = cfgs[0]
+    else:
+        found = [c for c in cfgs if c.warehouse_id == args.warehouse]
+        if not found:
+            known = ", ".join(str(c.warehouse_id) for c in cfgs)
+            raise ConfigError(f"--warehouse: {args.warehouse}: not in the preset (known: {known})")
+        cfg = found[0]
+    if args.rates is not None:
+        li, lo = _parse_rates(args.rates)
+        cfg = cfg.replace(rate_storage_per_min=li, rate_retrieval_per_min=lo)
+    return cfg
+
+
+def optimal(args) -> dict:
+    """The --json object (ConfigError or ModelError on input the MDP cannot take)."""
+    cfg = _config(args)
+    mdp = opt.SlotMDP.from_config(cfg, args.q_max)
+    sol = opt.solve(mdp)
+    best = opt.evaluate(mdp, sol.start)
+    policies = []
+    for name in (*HEURISTICS, "slowest_free"):
+        try:
+            start = (opt.slowest_free(mdp) if name == "slowest_free"
+                     else opt.heuristic_start(mdp, name))
+        except opt.ModelError as exc:
+            policies.append({"name": name, "mean_queue": None, "gap": None,
+                             "same_as_optimum": False, "at_cut": None, "note": str(exc)})
+            continue
+        ev = opt.evaluate(mdp, start)
+        policies.append({"name": name, "mean_queue": ev.mean_queue,
+                         "gap": ev.mean_queue / best.mean_queue - 1,
+                         "same_as_optimum": bool((start == sol.start).all()),
+                         "at_cut": ev.at_cut,
+                         "note": "reference, not a heuristic" if name == "slowest_free" else ""})
+    exact = [p for p in policies if p["mean_queue"] is not None and p["name"] in HEURISTICS]
+    top = min(exact, key=lambda p: p["mean_queue"]) if exact else None
+    tied = [p["name"] for p in exact if top and p["mean_queue"] <= top["mean_queue"] * (1 + 1e-12)]
+    return {
+        "preset": str(args.preset), "warehouse": cfg.name,
+        "rates_override": list(_parse_rates(args.rates)) if args.rates else None,
+        "q_max": mdp.q_max, "states": mdp.n_states, "slot_s": cfg.slot_s,
+        "lambda_per_min": float(cfg.rate_per_s.sum() * 60), "load": mdp.load,
+        "robots": [{"robot": mdp.robot_name(k), "type": cfg.fleet[k],
+                    "speed_mps": float(cfg.speeds_mps[k]),
+                    "mean_service_s": float(mdp.mean_service_s[k]),
+                    "p_done": float(mdp.p_done[k])} for k in range(mdp.k)],
+        "optimal": {"mean_queue": best.mean_queue, "gain_lower": sol.gain - sol.gain_error,
+                    "gain_upper": sol.gain + sol.gain_error, "iterations": sol.iterations,
+                    "seconds": sol.seconds, "converged": sol.converged, "at_cut": best.at_cut,
+                    "dropped_per_slot": best.dropped_per_slot,
+                    "idle_while_waiting": best.idle_while_waiting,
+                    "utilization": best.utilization},
+        "policies": policies,
+        "best_heuristic": ({"name": top["name"], "tied": tied, "mean_queue": top["mean_queue"],
+                            "gap": top["gap"]} if top else None),
+        "thresholds": [{"busy": [mdp.robot_name(b) for b in t.busy],
+                        "robot": mdp.robot_name(t.robot), "starts_from_q": t.starts_from,
+                        "monotone": t.monotone} for t in opt.thresholds(mdp, sol.start)],
+    }
+
+
+def _print(result: dict) -> None:
+    o = result["optimal"]
+    robots = ", ".join(f"{r['robot']} {r['mean_service_s']:.1f} s (p={r['p_done']:.3f})"
+                       for r in result["robots"])
+    print(f"{PROG}: preset {result['preset']}, {result['warehouse']}: lambda = "
+          f"{result['lambda_per_min']:.3g}/min, slot {result['slot_s']:g} s, slotted load "
+          f"rho = {result['load']:.3f}")
+    print(f"robots (mean service, P(done within a slot)): {robots}")
+    print(f"MDP: (Q, busy robots), Q cut at {result['q_max']}: {result['states']} states; "
+          f"RVI {o['iterations']} iterations, {o['seconds']:.2f} s, optimal mean cost in "
+          f"[{o['gain_lower']:.8f}, {o['gain_upper']:.8f}]")
+    print(f"optimal average queue {o['mean_queue']:.5f} (P(Q at the cut) {o['at_cut']:.1e}, "
+          f"dropped {o['dropped_per_slot']:.1e}/slot, a robot idle while a task waits "
+          f"{o['idle_while_waiting']:.3f} of slots)")
+    print()
+    width = max(len(p["name"]) for p in result["policies"])
+    print(f"  {'policy':<{width}}  mean queue       gap")
+    print(f"  {'optimal':<{width}}  {o['mean_queue']:10.5f}")
+    for p in result["policies"]:
+        if p["mean_queue"] is None:
+            print(f"  {p['name']:<{width}}  {'-':>10}            not on the chain: "
+                  "its choice of robots depends on the split Q_I/Q_O and its draws")
+            continue
+        note = " (= optimum)" if p["same_as_optimum"] else ""
+        note += f" ({p['note']})" if p["note"] else ""
+        print(f"  {p['name']:<{width}}  {p['mean_queue']:10.5f}  {p['gap']:+8.2%}{note}")
+    b = result["best_heuristic"]
+    if b:
+        print(f"best heuristic: {', '.join(b['tied'])}: {b['gap']:+.2%} above the optimum")
+    print()
+    print("optimal policy: a free robot starts a task iff Q (waiting, before the decision) "
+          ">= the value\n(never idle, fastest first: 1 + the number of faster free robots)")
+    names = [r["robot"] for r in result["robots"]]
+    rows: dict[str, dict[str, str]] = {}
+    for t in result["thresholds"]:
+        value = "-" if t["starts_from_q"] is None else str(t["starts_from_q"])
+        rows.setdefault(", ".join(t["busy"]) or "none", {})[t["robot"]] = (
+            value if t["monotone"] else value + "*")
+    first = max(len("busy robots"), *map(len, rows))
+    print(f"  {'busy robots':<{first}}  " + "  ".join(f"{n:>8}" for n in names))
+    for busy, cells in rows.items():
+        print(f"  {busy:<{first}}  " + "  ".join(f"{cells.get(n, ''):>8}" for n in names))
+    if any(not t["monotone"] for t in result["thresholds"]):
+        print("  * not a threshold: the robot starts at that Q but not at every larger one")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:           # --help (0) or a usage error (2, already printed)
+        return exc.code if isinstance(exc.code, int) else 2
+    try:
+        result = optimal(args)
+    except (ConfigError, opt.ModelError) as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(result, indent=2, allow_nan=False))
+    else:
+        _print(result)
+    if not result["optimal"]["converged"]:
+        print(f"{PROG}: relative value iteration did not converge; the bracket above is "
+              "the best bound reached", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
