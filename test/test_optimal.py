@@ -283,14 +283,7 @@ def test_the_command_refuses_bad_input_with_one_line(argv, key, capsys):
 
 
 # PPO against the optimum --------------------------------------------------------------
-# PPO trains for a fixed number of updates on the small preset. The overrides of Table I's
-# PPOConfig are what got there within the test's time on this machine: eq 11's reward (its
-# dispatch term marks a needless idle at once; with -Q, the objective itself, 2 of 7 seeds
-# ended 34% and 115% above the optimum), a smaller network, no entropy bonus, a learning
-# rate annealed to 0, a short discount; 150 updates (at 100, 1 of 4 seeds diverged).
-PPO_ENVS, PPO_UPDATES = 16, 150
-PPO = dict(rollout_steps=128, minibatch_size=256, learning_rate=3e-4, ent_coef=0.0,
-           gamma=0.95, clip_vloss=False, anneal_lr=True, hidden=(64, 64, 64))
+PPO_ENVS, PPO_UPDATES, PPO = opt.SMALL_PPO_ENVS, opt.SMALL_PPO_UPDATES, opt.SMALL_PPO
 EVAL_COPIES, EVAL_SLOTS, EVAL_WARMUP = 1024, 1800, 300
 
 

@@ -60,4 +60,7 @@ def test_the_numbers_are_finite_and_plausible(quick):
         for policy in ("fl", "dl", "fcfs_fastest", "nearest"):
             assert math.isfinite(mixed["evaluation"][policy][name]["mean"])
     assert set(results["per_robot"]["paper_fl"]["fl"]) == set(names)
-    assert len(results["verdict"]) == len(names) + 1 + len(mixed["fleets"])
+    o = results["optimum"]
+    assert 0 < o["optimal"] <= min(q for q in o["heuristics"].values() if q is not None)
+    assert math.isfinite(o["ppo"]["mean"]) and o["ppo"]["mean"] > 0
+    assert len(results["verdict"]) == len(names) + 2 + len(mixed["fleets"])

@@ -436,3 +436,13 @@ def thresholds(mdp: SlotMDP, start: np.ndarray, q_limit: int | None = None) -> l
             out.append(Threshold(tuple(int(i) for i in np.flatnonzero(mdp.bits[b])), r, first,
                                  monotone))
     return out
+
+
+# PPO on the small preset (test/test_optimal.py, ./wms reproduce): overrides of Table I's
+# PPOConfig that got within the test's time on this machine: eq 11's reward (its dispatch
+# term marks a needless idle at once; with -Q, the objective itself, 2 of 7 seeds ended 34%
+# and 115% above the optimum), a smaller network, no entropy bonus, a learning rate
+# annealed to 0, a short discount; 150 updates (at 100, 1 of 4 seeds diverged).
+SMALL_PPO_ENVS, SMALL_PPO_UPDATES = 16, 150
+SMALL_PPO = dict(rollout_steps=128, minibatch_size=256, learning_rate=3e-4, ent_coef=0.0,
+                 gamma=0.95, clip_vloss=False, anneal_lr=True, hidden=(64, 64, 64))

@@ -133,6 +133,11 @@ def verdict(results: dict) -> list[str]:
     total = len(results["warehouses"]) * len(grid["rates_per_min"]) ** 2
     lines.append(f"Off the training rates (Figs 7-8): FL's queue below DL's at {wins} of "
                  f"{total} grid points.")
+    o = results["optimum"]
+    b = o["best_heuristic"]
+    lines.append(f"Small instance: PPO {o['ppo']['gap']:+.2%} from the optimum "
+                 f"({o['ppo']['mean']:.4f} +- {o['ppo']['ci95']:.4f} vs {o['optimal']:.4f}); "
+                 f"best heuristic {b['name']} {b['gap']:+.2%}.")
     mixed = results["per_robot"]["mixed_fleets"]["evaluation"]
     for name in mixed["fl"]:
         fl, dl = mixed["fl"][name], mixed["dl"][name]
@@ -194,6 +199,15 @@ def markdown(results: dict) -> str:
             "| warehouse | FL per-robot | FL fixed-size (MLP) |", "|---|---|---|"]
     for name in results["warehouses"]:
         out.append(f"| {name} | {_pm(pr['paper_fl']['fl'][name])} | {_pm(ev['fl'][name])} |")
-    out += ["", "## What the evidence says", "", *(f"- {v}" for v in results["verdict"]), "",
+    o = results["optimum"]
+    out += ["", "## PPO against the optimum (config/small.yaml, exponential service)", "",
+            "| policy | mean queue | gap to the optimum |", "|---|---|---|",
+            f"| optimal (`./wms optimal`, exact) | {o['optimal']:.4f} | - |"]
+    for name, q in o["heuristics"].items():
+        if q is not None:
+            out.append(f"| {name} (exact) | {q:.4f} | {q / o['optimal'] - 1:+.2%} |")
+    out += [f"| PPO, {o['ppo']['updates']} updates (simulated, 95% CI) | {_pm(o['ppo'])} | "
+            f"{o['ppo']['gap']:+.2%} |", "", "## What the evidence says", "",
+            *(f"- {v}" for v in results["verdict"]), "",
             "## Figures", "", *(f"- `{f}`: {c}" for f, c in results["figures"].items()), ""]
     return "\n".join(out)

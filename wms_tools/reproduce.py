@@ -41,10 +41,14 @@ class Plan:
     ablation: tuple = ((4, 3), (1, 1))   # (Omega, M-bar) besides the main one
     ablation_seeds: int = 2
     per_robot_seeds: int = 2   # the shared-weights agent: mixed fleets, and paper beside MLP
+    optimum_updates: int = 150  # PPO on config/small.yaml against ./wms optimal's optimum
+    optimum_copies: int = 1024  # evaluation: copies x slots (after a warm-up of slots / 6)
+    optimum_slots: int = 1800
 
 
 QUICK = Plan(seeds=2, updates=6, envs=2, rollout_steps=256, eval_episodes=6, grid_episodes=1,
-             ablation=((2, 3), (1, 1)), ablation_seeds=1, per_robot_seeds=1)
+             ablation=((2, 3), (1, 1)), ablation_seeds=1, per_robot_seeds=1,
+             optimum_updates=10, optimum_copies=64, optimum_slots=600)
 
 MIXED = "mixed_fleets"   # config/mixed_fleets.yaml: 6, 10 and 14 robots
 
@@ -85,6 +89,50 @@ def train_job(preset: str, mode: str, seed: int, plan: Plan, omega: int, m_bar: 
             "logs": {ln.config.name: _windows(ln, plan.envs) for ln in learners}}
 
 
+def optimum_job(plan: Plan, out: Path) -> dict:
+    """PPO on the small instance with wms_scheduler.optimal's settings (a separate process)."""
+    import torch
+
+    from wms_scheduler import optimal as opt
+    from wms_scheduler.ppo import PPOConfig
+    from wms_scheduler.trainer import WarehouseLearner
+
+    torch.set_num_threads(1)
+    start = time.monotonic()
+    (cfg,) = load_preset("small")
+    learner = WarehouseLearner.create(cfg, opt.SMALL_PPO_ENVS, 0,
+                                      PPOConfig(seed=0, **opt.SMALL_PPO))
+    learner.agent.total_updates = plan.optimum_updates   # the annealing's horizon
+    for _ in range(plan.optimum_updates):
+        learner.rollout_and_update()
+    learner.save(out / cfg.name / "checkpoint.pt")
+    return {"mode": "optimum", "dir": str(out), "wall_s": time.monotonic() - start}
+
+
+def _optimum(job: dict, plan: Plan) -> dict:
+    """./wms optimal's exact values beside PPO's mean queue (long runs from empty)."""
+    import argparse
+
+    from wms_scheduler import optimal as opt
+    from wms_scheduler.evaluation import resolve_policies
+    from wms_scheduler.runner import run_policy
+    from wms_scheduler.trainer import EVAL_SEED_BASE
+    from wms_tools import cmd_optimal
+
+    exact = cmd_optimal.optimal(argparse.Namespace(preset="small", warehouse=None, rates=None,
+                                                   q_max=opt.DEFAULT_Q_MAX))
+    configs = load_preset("small")
+    (policy,), _ = resolve_policies(job["dir"], configs)   # most probable action
+    summary, _ = run_policy(configs * plan.optimum_copies, policy, plan.optimum_slots,
+                            EVAL_SEED_BASE, warmup=plan.optimum_slots // 6)
+    mean, half = mean_ci(summary.mean_queue)
+    best = exact["optimal"]["mean_queue"]
+    return {"optimal": best, "best_heuristic": exact["best_heuristic"],
+            "heuristics": {p["name"]: p["mean_queue"] for p in exact["policies"]},
+            "ppo": {"mean": mean, "ci95": half, "gap": mean / best - 1,
+                    "updates": plan.optimum_updates, "train_wall_s": job["wall_s"]}}
+
+
 def _windows(learner, envs: int) -> dict:
     """Per episode window: the mean over the parallel copies (they end windows together)."""
     log = learner.log
@@ -112,18 +160,21 @@ def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
     done = []
     workers = min(len(jobs), max(1, len(os.sched_getaffinity(0))))
     with ProcessPoolExecutor(workers) as pool:
-        futures = [pool.submit(train_job, pre, mode, s, plan, o, m, out / "models" /
-                               f"{pre}_{net}_{mode}_omega{o}_mbar{m}_seed{s}", net)
-                   for pre, net, mode, s, o, m in jobs]
+        futures = [pool.submit(optimum_job, plan, out / "models" / "small_optimum")]
+        futures += [pool.submit(train_job, pre, mode, s, plan, o, m, out / "models" /
+                                f"{pre}_{net}_{mode}_omega{o}_mbar{m}_seed{s}", net)
+                    for pre, net, mode, s, o, m in jobs]
         for f in as_completed(futures):
             done.append(f.result())
             if progress:
-                progress(len(done), len(jobs))
+                progress(len(done), len(futures))
     train_s = time.monotonic() - started
     configs = load_preset(preset)
     results = {"preset": preset, "plan": dataclasses.asdict(plan), "commit": _commit(),
                "train_wall_s": train_s, "warehouses": [c.name for c in configs],
                "theory": {c.name: _theory(c) for c in configs}}
+    (optimum,) = [j for j in done if j["mode"] == "optimum"]
+    done = [j for j in done if j["mode"] != "optimum"]
     paper = [j for j in done if j["preset"] == preset and j["network"] == "mlp"]
     main = [j for j in paper if (j["omega"], j["m_bar"]) == (plan.omega, plan.m_bar)]
     results["curves"] = _curves(main, configs)
@@ -131,6 +182,7 @@ def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
     results["ablation"] = _ablation(paper, configs, plan)
     results["grid"] = _grid(main, configs, plan)
     results["per_robot"] = _per_robot(done, preset, configs, plan)
+    results["optimum"] = _optimum(optimum, plan)
     results["wall_s"] = time.monotonic() - started
     return results
 
