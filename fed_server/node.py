@@ -48,7 +48,7 @@ from wms_tools.ros_fed import msg_to_weights, round_to_msg, weights_to_msg
 
 FED_DEFAULTS = {f"fed.{k}": f.default for k, f in FedConfig.__dataclass_fields__.items()}
 NODE_DEFAULTS = {"warehouses": [1, 2, 3], "rounds": 0, "checkpoint": "", "keys_dir": "",
-                 "n_robots": 10, "observation": "paper", "init_seed": 0}
+                 "n_robots": 10, "observation": "paper", "network": "mlp", "init_seed": 0}
 TICK_S = 0.05
 ACK_WAIT_S = 1.0
 """longest wait for the global's readers to acknowledge it before the next announcement
@@ -92,7 +92,11 @@ def make_core(p: dict) -> FedServerCore:
     from wms_scheduler.ppo import PPO, PPOConfig
 
     torch.set_num_threads(1)  # only builds the initial model; the cores are shared
-    agent = PPO(obs_dim, [N_ACTIONS] * p["n_robots"], PPOConfig(seed=p["init_seed"]))
+    try:  # the WMS agents' network: "mlp" (Table I) or "per_robot" (any fleet size)
+        ppo = PPOConfig(seed=p["init_seed"], network=p["network"])
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    agent = PPO(obs_dim, [N_ACTIONS] * p["n_robots"], ppo)
     try:
         core = FedServerCore(ids, Architecture.of_agent(agent), config,
                              initial_weights=agent_weights(agent), allow_list=allow_list,
