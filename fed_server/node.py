@@ -29,7 +29,6 @@ from pathlib import Path
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
@@ -44,6 +43,7 @@ from wms_scheduler.observation import observation_size
 from wms_scheduler.view import N_ACTIONS
 from wms_tools import qos, ros_params
 from wms_tools.logging_once import OnceLogger
+from wms_tools.node_main import run_node
 from wms_tools.ros_fed import msg_to_weights, round_to_msg, weights_to_msg
 
 FED_DEFAULTS = {f"fed.{k}": f.default for k, f in FedConfig.__dataclass_fields__.items()}
@@ -219,20 +219,12 @@ class FedServer(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    code = 0
-    try:
+    def body():
         node = FedServer()
         rclpy.spin_until_future_complete(node, node.finished)
         node.wait_for_acks(EXIT_GRACE_S)
-    except ConfigError as e:
-        print(f"fed_server: {e}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        rclpy.try_shutdown()
-    return code
+
+    return run_node("fed_server", body, args)
 
 
 if __name__ == "__main__":

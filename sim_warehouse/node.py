@@ -16,15 +16,14 @@ import sys
 import time
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from wms_msgs.msg import AssignmentArray, WarehouseReport
 
-from sim_warehouse.config import ConfigError
 from sim_warehouse.theory import warehouse_analysis
 from sim_warehouse.world import SimWorld
 from wms_tools import qos, ros_convert, ros_params
 from wms_tools.logging_once import OnceLogger
+from wms_tools.node_main import run_node
 
 NODE_DEFAULTS = {"lockstep": True, "lockstep_timeout_s": 2.0, "realtime_speedup": 1.0,
                  "max_slots": 0, "wait_for_recorder": False, "startup_timeout_s": 60.0}
@@ -98,22 +97,7 @@ def run(node: SimWarehouse) -> None:
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    code = 0
-    try:
-        node = SimWarehouse()
-        run(node)
-    except ConfigError as e:
-        print(f"sim_warehouse: {e}", file=sys.stderr)
-        code = 2
-    except TimeoutError as e:
-        print(f"sim_warehouse: {e}", file=sys.stderr)
-        code = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        rclpy.try_shutdown()
-    return code
+    return run_node("sim_warehouse", lambda: run(SimWarehouse()), args)
 
 
 if __name__ == "__main__":

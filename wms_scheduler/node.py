@@ -17,11 +17,9 @@ import sys
 import time
 from pathlib import Path
 
-import rclpy
 import torch
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import (
-    ExternalShutdownException,
     MultiThreadedExecutor,
     SingleThreadedExecutor,
 )
@@ -39,6 +37,7 @@ from wms_scheduler.trainer import OnlineLearner, agent_policy, load_agent_for, s
 from wms_scheduler.view import N_ACTIONS
 from wms_tools import qos, ros_convert, ros_params
 from wms_tools.logging_once import OnceLogger
+from wms_tools.node_main import run_node
 
 MODES = ("act", "learn")
 PPO_FIELDS = {k: v.default for k, v in PPOConfig.__dataclass_fields__.items()
@@ -190,22 +189,14 @@ class WmsScheduler(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    code = 0
-    try:
+    def body():
         node = WmsScheduler()
         # federated: the round callbacks must run while the report callback waits
         executor = MultiThreadedExecutor(2) if node.fed else SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
-    except ConfigError as e:
-        print(f"wms_scheduler: {e}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        rclpy.try_shutdown()
-    return code
+
+    return run_node("wms_scheduler", body, args)
 
 
 if __name__ == "__main__":
