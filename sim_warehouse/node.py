@@ -16,6 +16,7 @@ import sys
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.node import Node
 from wms_msgs.msg import AssignmentArray, WarehouseReport
 
@@ -91,6 +92,10 @@ def run(node: SimWarehouse) -> None:
         while time.monotonic() < deadline and not (lockstep and slot in node.pending):
             rclpy.spin_once(node, timeout_sec=max(0.0, deadline - time.monotonic()))
         node.finish_slot()
+    # a reliable writer's unacknowledged samples die with its process: let the readers (the
+    # recorder may lag) take the last reports before exiting
+    if not node.pub.wait_for_all_acked(Duration(seconds=node.opts["startup_timeout_s"])):
+        node.get_logger().warning("readers of report had not acknowledged the last reports")
     w = node.world
     node.get_logger().info(f"{node.cfg.name}: done after {w.slot} slots; "
                            f"{w.rejected_total} assignments refused, {w.missed_total} slots missed")
