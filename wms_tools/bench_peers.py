@@ -75,6 +75,7 @@ from sim_warehouse.theory import hetero_exact_lq
 from wms_scheduler.policies import fcfs_fastest
 from wms_scheduler.queues import RETRIEVAL, STORAGE
 from wms_scheduler.view import action_mask
+from wms_tools.stats import mean_ci
 
 MODELS = ("route", "exponential")
 SIMULATORS = ("engine", "simpy", "ciw")
@@ -354,17 +355,6 @@ def engine_n1_slots_per_s(setup: PeerSetup, slots: int) -> float:
 
 
 # Statistics ---------------------------------------------------------------------------
-def mean_ci(values, confidence: float = 0.95) -> tuple[float, float]:
-    """Mean and Student-t CI half-width of independent values."""
-    from scipy import stats
-
-    x = np.asarray(values, dtype=float)
-    if x.size < 2:
-        return float(x.mean()), math.inf
-    half = stats.t.ppf(0.5 + confidence / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
-    return float(x.mean()), float(half)
-
-
 def summarize(reps: list[dict], wall_s: float) -> dict:
     lq, half = mean_ci([r["lq"] for r in reps])
     out = {
