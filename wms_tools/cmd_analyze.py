@@ -96,7 +96,7 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _parse_rates(text: str) -> tuple[float, float]:
+def parse_rates(text: str) -> tuple[float, float]:
     parts = text.split(",")
     try:
         if len(parts) != 2:
@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:           # --help (0) or a usage error (2, already printed)
         return exc.code if isinstance(exc.code, int) else 2
     try:
-        rates = _parse_rates(args.rates) if args.rates is not None else None
+        rates = parse_rates(args.rates) if args.rates is not None else None
         result = analyze(args.preset, rates)
     except ConfigError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)

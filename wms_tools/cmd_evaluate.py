@@ -18,7 +18,7 @@ from wms_scheduler.evaluation import METRICS, evaluate, resolve_policies
 from wms_scheduler.policies import HEURISTICS
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
 from wms_tools import workspace
-from wms_tools.cmd_analyze import _parse_rates
+from wms_tools.cmd_analyze import parse_rates
 
 PROG = "wms evaluate"
 
@@ -114,7 +114,7 @@ def _num(x: float) -> float | None:
 def prepare(args):
     """Configurations, policies and reward of the arguments; ValueError (ConfigError, the
     checkpoint loader's reasons) on bad input, before anything runs."""
-    rates = _parse_rates(args.rates) if args.rates is not None else None
+    rates = parse_rates(args.rates) if args.rates is not None else None
     for key in ("episodes", "threads"):
         if getattr(args, key) < 1:
             raise ConfigError(f"--{key}: {getattr(args, key)}: must be >= 1")

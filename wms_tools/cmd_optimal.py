@@ -15,7 +15,7 @@ from sim_warehouse.config import ConfigError, load_preset
 from wms_scheduler import optimal as opt
 from wms_scheduler.policies import HEURISTICS
 from wms_tools import workspace
-from wms_tools.cmd_analyze import _parse_rates
+from wms_tools.cmd_analyze import parse_rates
 
 PROG = "wms optimal"
 
@@ -88,7 +88,7 @@ def _config(args):
             raise ConfigError(f"--warehouse: {args.warehouse}: not in the preset (known: {known})")
         cfg = found[0]
     if args.rates is not None:
-        li, lo = _parse_rates(args.rates)
+        li, lo = parse_rates(args.rates)
         cfg = cfg.replace(rate_storage_per_min=li, rate_retrieval_per_min=lo)
     return cfg
 
@@ -119,7 +119,7 @@ def optimal(args) -> dict:
     tied = [p["name"] for p in exact if top and p["mean_queue"] <= top["mean_queue"] * (1 + 1e-12)]
     return {
         "preset": str(args.preset), "warehouse": cfg.name,
-        "rates_override": list(_parse_rates(args.rates)) if args.rates else None,
+        "rates_override": list(parse_rates(args.rates)) if args.rates else None,
         "q_max": mdp.q_max, "states": mdp.n_states, "slot_s": cfg.slot_s,
         "lambda_per_min": float(cfg.rate_per_s.sum() * 60), "load": mdp.load,
         "robots": [{"robot": mdp.robot_name(k), "type": cfg.fleet[k],
