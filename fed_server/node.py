@@ -38,13 +38,14 @@ from fed_server.rounds import FedConfig, FedServerCore, RoundResult
 from fed_server.signing import ALLOW_LIST_FILE, KeyFileError, load_allow_list, load_key
 from fed_server.validation import default_max_bytes
 from fed_server.weights import SERVER_SENDER, Architecture, agent_weights, warehouse_sender
-from sim_warehouse.config import ConfigError, _typed
+from ros_adapters import qos
+from ros_adapters.convert_fed import msg_to_weights, round_to_msg, weights_to_msg
+from ros_adapters.node_main import run_node
+from ros_adapters.once_logger import OnceLogger
+from ros_adapters.params import declare
+from sim_warehouse.config import ConfigError, typed_param
+from sim_warehouse.kinds import N_ACTIONS
 from wms_scheduler.observation import observation_size
-from wms_scheduler.view import N_ACTIONS
-from wms_tools import qos, ros_params
-from wms_tools.logging_once import OnceLogger
-from wms_tools.node_main import run_node
-from wms_tools.ros_fed import msg_to_weights, round_to_msg, weights_to_msg
 
 FED_DEFAULTS = {f"fed.{k}": f.default for k, f in FedConfig.__dataclass_fields__.items()}
 NODE_DEFAULTS = {"warehouses": [1, 2, 3], "rounds": 0, "checkpoint": "", "keys_dir": "",
@@ -59,7 +60,7 @@ EXIT_GRACE_S = 5.0
 
 def make_core(p: dict) -> FedServerCore:
     """The core from the node's parameters (flat names); ConfigError naming a bad value."""
-    p = {k: _typed(p, k, d) for k, d in {**FED_DEFAULTS, **NODE_DEFAULTS}.items()
+    p = {k: typed_param(p, k, d) for k, d in {**FED_DEFAULTS, **NODE_DEFAULTS}.items()
          if not isinstance(d, list)} | {"warehouses": p["warehouses"]}
     ids = p["warehouses"]
     if not isinstance(ids, list | tuple | array.array) or len(ids) == 0:
@@ -119,7 +120,7 @@ def make_core(p: dict) -> FedServerCore:
 class FedServer(Node):
     def __init__(self):
         super().__init__("fed_server")
-        self.opts = ros_params.declare(self, {**FED_DEFAULTS, **NODE_DEFAULTS})
+        self.opts = declare(self, {**FED_DEFAULTS, **NODE_DEFAULTS})
         self.core = make_core(self.opts)
         self.max_bytes = self.core.config.max_bytes or default_max_bytes(self.core.architecture)
         self.refused_unread = 0  # oversized before conversion: the core never saw them

@@ -139,7 +139,7 @@ class WarehouseConfig:
         """
         d = cls()
         lay = Layout(**{
-            k: _typed(params, f"layout.{k}", getattr(d.layout, k))
+            k: typed_param(params, f"layout.{k}", getattr(d.layout, k))
             for k in Layout.__dataclass_fields__
         })
         types = dict(d.robot_types)
@@ -151,8 +151,8 @@ class WarehouseConfig:
             base = types[name]
             types[name] = RobotType(
                 name,
-                _typed(params, f"robot_types.{name}.speed_factor", base.speed_factor),
-                _typed(params, f"robot_types.{name}.pick_place_s", base.pick_place_s),
+                typed_param(params, f"robot_types.{name}.speed_factor", base.speed_factor),
+                typed_param(params, f"robot_types.{name}.pick_place_s", base.pick_place_s),
             )
         fleet = d.fleet
         if "fleet.types" in params or "fleet.counts" in params:
@@ -176,7 +176,7 @@ class WarehouseConfig:
             if not fleet:
                 raise ConfigError(f"fleet.counts: {counts}: zero robots; "
                                   "a warehouse needs at least one")
-        scalars = {k: _typed(params, k, getattr(d, k)) for k in _SCALARS}
+        scalars = {k: typed_param(params, k, getattr(d, k)) for k in _SCALARS}
         return check(cls(layout=lay, fleet=fleet, robot_types=types, **scalars))
 
     def to_params(self) -> dict:
@@ -198,7 +198,7 @@ _SCALARS = ("warehouse_id", "max_speed_mps", "rate_storage_per_min", "rate_retri
             "slot_s", "episode_slots", "service_model", "seed")
 
 
-def _typed(params: dict, key: str, default):
+def typed_param(params: dict, key: str, default):
     """params[key] converted to the type of default, or ConfigError naming key and value."""
     if key not in params:
         return default

@@ -6,7 +6,7 @@ differ. One numpy Generator drives the batch, so a trajectory is fixed by (confi
 
 One slot t, in order:
   1. the decision: free robots take the next task of the kind they were given (FCFS,
-     over-assignment granted in fleet order; see wms_scheduler.queues);
+     over-assignment granted in fleet order; see sim_warehouse.queues);
   2. each dispatched task gets its service time from the robot's route (layout.route_m)
      and speed, plus pick-and-place time (or an exponential time of the same mean);
   3. time advances slot_s; a robot whose task ends within the slot is free at the next
@@ -22,11 +22,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from wms_scheduler.queues import RETRIEVAL, STORAGE, Dispatch, TaskQueues
-from wms_scheduler.view import RobotArrays, SlotView, build_view
-
 from . import layout as travel
 from .config import WarehouseConfig
+from .kinds import IDLE, RETRIEVAL, STORAGE
+from .queues import Dispatch, TaskQueues
+from .view import RobotArrays, SlotView, build_view
 
 _EPS_S = 1e-9  # a task ending exactly on a slot boundary frees its robot at that boundary
 
@@ -127,7 +127,7 @@ class BatchEngine:
         d = self.queues.dispatch(kinds, ~self.busy)
         queue_after = self.queues.length.copy()
         # 2. service times from the routes
-        go = d.kind != 0
+        go = d.kind != IDLE
         route, end_row, end_col = travel.route_m(self.layout, d.kind, self.row, self.col,
                                                  d.row, d.col)
         service = route / self.speed + self.pick_place
@@ -153,7 +153,7 @@ class BatchEngine:
         self.busy &= ~done
         self.remaining_s[done] = 0.0
         self.task_id[done] = 0
-        self.task_kind[done] = 0
+        self.task_kind[done] = IDLE
         # 4. arrivals during the slot
         arrivals, arrival_fields = self._arrive(now)
         self.queues.push(*arrival_fields)

@@ -15,8 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from .config import Layout
-
-STORAGE, RETRIEVAL = 1, 2  # TaskArrival.KIND_*
+from .kinds import RETRIEVAL, STORAGE
 
 
 def station_to_block_m(layout: Layout, i, j):

@@ -20,11 +20,12 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from wms_msgs.msg import AssignmentArray, WarehouseReport
 
+from ros_adapters import convert, qos
+from ros_adapters.node_main import run_node
+from ros_adapters.once_logger import OnceLogger
+from ros_adapters.params import declare, warehouse_config
 from sim_warehouse.theory import warehouse_analysis
 from sim_warehouse.world import SimWorld
-from wms_tools import qos, ros_convert, ros_params
-from wms_tools.logging_once import OnceLogger
-from wms_tools.node_main import run_node
 
 NODE_DEFAULTS = {"lockstep": True, "lockstep_timeout_s": 2.0, "realtime_speedup": 1.0,
                  "max_slots": 0, "wait_for_recorder": False, "startup_timeout_s": 60.0}
@@ -33,8 +34,8 @@ NODE_DEFAULTS = {"lockstep": True, "lockstep_timeout_s": 2.0, "realtime_speedup"
 class SimWarehouse(Node):
     def __init__(self):
         super().__init__("sim_warehouse")
-        self.cfg = ros_params.warehouse_config(self)
-        self.opts = ros_params.declare(self, NODE_DEFAULTS)
+        self.cfg = warehouse_config(self)
+        self.opts = declare(self, NODE_DEFAULTS)
         self.world = SimWorld(self.cfg)
         self.log = OnceLogger(self.get_logger())
         for warning in warehouse_analysis(self.cfg)["warnings"]:
@@ -48,20 +49,20 @@ class SimWarehouse(Node):
         self.pending[msg.slot] = msg
 
     def publish_report(self) -> None:
-        self.pub.publish(ros_convert.report_to_msg(self.world.report(), self.cfg.name))
+        self.pub.publish(convert.report_to_msg(self.world.report(), self.cfg.name))
 
     def finish_slot(self) -> None:
         """Apply the current slot's assignments (or run it idle) and drop stale ones."""
         slot = self.world.slot
         for other in [s for s in self.pending if s != slot]:
             msg = self.pending.pop(other)
-            self.refused(self.world.apply(msg.slot, ros_convert.msg_to_assignments(msg)))
+            self.refused(self.world.apply(msg.slot, convert.msg_to_assignments(msg)))
         msg = self.pending.pop(slot, None)
         if msg is None:
             self.world.skip()
             self.log.warning("missed", f"no assignments for slot {slot}: ran it idle")
         else:
-            self.refused(self.world.apply(slot, ros_convert.msg_to_assignments(msg)))
+            self.refused(self.world.apply(slot, convert.msg_to_assignments(msg)))
 
     def refused(self, refusals) -> None:
         for r in refusals:

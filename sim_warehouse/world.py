@@ -15,12 +15,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from wms_scheduler.queues import IDLE, RETRIEVAL, STORAGE
-
 from .config import WarehouseConfig
 from .engine import BatchEngine
-
-KIND_NAMES = {STORAGE: "storage", RETRIEVAL: "retrieval"}
+from .kinds import IDLE, KIND_NAMES, RETRIEVAL, STORAGE
 
 
 class Tasks(NamedTuple):

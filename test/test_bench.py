@@ -11,7 +11,7 @@ import pytest
 
 from sim_warehouse import layout as travel
 from sim_warehouse.config import load_preset
-from wms_scheduler.queues import RETRIEVAL, STORAGE
+from sim_warehouse.kinds import RETRIEVAL, STORAGE
 from wms_tools import workspace
 
 ROOT = workspace.ROOT

@@ -12,9 +12,9 @@ import pytest
 
 from sim_warehouse.config import load_preset
 from sim_warehouse.engine import BatchEngine
+from sim_warehouse.view import action_mask
 from wms_scheduler.policies import HEURISTICS, fcfs_fastest, make_policy
 from wms_scheduler.runner import run_policy
-from wms_scheduler.view import action_mask
 
 PAPER = load_preset("paper")
 HEAVY = load_preset("paper_heavy")

@@ -32,10 +32,10 @@ import scipy.sparse.linalg as spla
 from sim_warehouse import theory as T
 from sim_warehouse.config import RobotType, WarehouseConfig, load_preset
 from sim_warehouse.engine import BatchEngine
+from sim_warehouse.kinds import IDLE
 from sim_warehouse.layout import RETRIEVAL, STORAGE, mean_route_by_start_m
+from sim_warehouse.view import action_mask
 from wms_scheduler.policies import fcfs_fastest
-from wms_scheduler.queues import IDLE
-from wms_scheduler.view import action_mask
 
 Z = 4.0  # two-sided; P(|N(0,1)| > 4) = 6e-5, so a seeded pass is not luck of the draw
 

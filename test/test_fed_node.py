@@ -18,12 +18,12 @@ from fed_server.client import check_global, make_update
 from fed_server.rounds import FedConfig, FedServerCore, RoundAnnouncement
 from fed_server.signing import load_key, load_public_key
 from fed_server.weights import Architecture, ModelWeights, agent_weights
+from ros_adapters import qos
+from ros_adapters.convert_fed import msg_to_round, msg_to_weights, round_to_msg, weights_to_msg
+from sim_warehouse.kinds import N_ACTIONS
 from wms_scheduler.observation import observation_size
 from wms_scheduler.ppo import PPO, PPOConfig
-from wms_scheduler.view import N_ACTIONS
-from wms_tools import qos
 from wms_tools.cmd_keys import create as create_keys
-from wms_tools.ros_fed import msg_to_round, msg_to_weights, round_to_msg, weights_to_msg
 
 N_ROBOTS, OBSERVATION, INIT_SEED = 2, "paper", 5
 

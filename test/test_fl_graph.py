@@ -9,11 +9,11 @@ from graph_util import graph_env, node_command, probe_node, spin_until, start, s
 
 from fed_server.rounds import FedConfig
 from fed_server.signing import AllowList, SigningKey, save_allow_list, save_key
+from ros_adapters import convert_fed, qos
 from sim_warehouse.config import load_preset
 from wms_scheduler.federated import FederatedTrainer
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.trainer import WarehouseLearner
-from wms_tools import qos, ros_fed
 
 WAREHOUSES = (1, 2)
 ROLLOUT, ROUNDS = 32, 3
@@ -52,7 +52,7 @@ def test_ros_federation_gives_the_in_process_global_models(tmp_path):
     with probe_node(env) as (node, executor):
         node.create_subscription(
             ModelWeights, "/fed/global_weights",
-            lambda m: globals_seen.setdefault(m.round, ros_fed.msg_to_weights(m, 10**8)),
+            lambda m: globals_seen.setdefault(m.round, convert_fed.msg_to_weights(m, 10**8)),
             qos.LATCHED)
         procs.append(start(node_command(
             "fed_server", namespace="/", params_file=None, warehouses=list(WAREHOUSES),

@@ -19,9 +19,10 @@ from hypothesis import strategies as st
 
 from sim_warehouse.config import ROBOT_TYPES, Layout, RobotType, WarehouseConfig
 from sim_warehouse.engine import BatchEngine
+from sim_warehouse.kinds import IDLE, RETRIEVAL, STORAGE
+from sim_warehouse.queues import TaskQueues
+from sim_warehouse.view import action_mask
 from wms_scheduler.policies import HEURISTICS, make_policy
-from wms_scheduler.queues import IDLE, RETRIEVAL, STORAGE, TaskQueues
-from wms_scheduler.view import action_mask
 
 SETTINGS = settings(max_examples=40, deadline=None)
 ACTION_SOURCES = HEURISTICS + ("raw",)

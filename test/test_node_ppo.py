@@ -12,10 +12,10 @@ import pytest
 import torch
 from graph_util import graph_env, node_command, probe_node, spin_until, start, stop
 
+from ros_adapters import qos
 from sim_warehouse.config import load_preset
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.trainer import WarehouseLearner, load_agent_for
-from wms_tools import qos
 
 CFG = load_preset("paper")[0]
 ROLLOUT = 32

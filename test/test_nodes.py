@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from graph_util import graph_env, node_command, probe_node, spin_until, start, stop
 
+from ros_adapters import qos
 from sim_warehouse.config import load_preset
 from wms_scheduler.policies import make_policy
 from wms_scheduler.runner import run_policy
-from wms_tools import qos
 
 SLOTS = 300
 
@@ -126,8 +126,8 @@ def test_wms_survives_duplicate_and_missing_reports(tmp_path):
     rebuilds its queues from the report's waiting list."""
     from wms_msgs.msg import AssignmentArray, WarehouseReport
 
+    from ros_adapters.convert import report_to_msg
     from sim_warehouse.world import SimWorld
-    from wms_tools.ros_convert import report_to_msg
 
     env = graph_env()
     world = SimWorld(load_preset("paper")[0])

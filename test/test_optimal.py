@@ -21,15 +21,15 @@ from scipy import stats
 
 from sim_warehouse.config import load_preset
 from sim_warehouse.engine import BatchEngine
+from sim_warehouse.stats import mean_ci
+from sim_warehouse.view import action_mask
 from wms_scheduler import optimal as opt
 from wms_scheduler.policies import HEURISTICS, make_policy
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.reward import RewardConfig
 from wms_scheduler.runner import run_policy
 from wms_scheduler.trainer import EVAL_SEED_BASE, WarehouseLearner, agent_policy
-from wms_scheduler.view import action_mask
 from wms_tools import cmd_optimal
-from wms_tools.stats import mean_ci
 
 Z = 4.0  # two-sided; P(|N(0,1)| > 4) = 6e-5: a seeded pass is no luck of the draw
 Z_CONFIDENCE = 1 - 2 * stats.norm.sf(Z)

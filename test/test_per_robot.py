@@ -13,6 +13,8 @@ import torch
 from fed_server.rounds import FedConfig
 from fed_server.weights import Architecture, agent_weights, load_weights
 from sim_warehouse.config import Layout, WarehouseConfig, load_preset
+from sim_warehouse.kinds import IDLE, RETRIEVAL, STORAGE
+from sim_warehouse.view import action_mask
 from wms_scheduler.env import WarehouseVecEnv
 from wms_scheduler.federated import FederatedTrainer
 from wms_scheduler.observation import (
@@ -23,9 +25,7 @@ from wms_scheduler.observation import (
 )
 from wms_scheduler.policies import random_policy
 from wms_scheduler.ppo import PPO, PPOConfig
-from wms_scheduler.queues import IDLE, RETRIEVAL, STORAGE
 from wms_scheduler.trainer import WarehouseLearner, load_agent
-from wms_scheduler.view import action_mask
 from wms_tools import cmd_train
 
 torch.set_num_threads(1)

@@ -9,6 +9,9 @@ import pytest
 
 from sim_warehouse import layout as travel
 from sim_warehouse.config import Layout
+from sim_warehouse.kinds import IDLE, RETRIEVAL, STORAGE
+from sim_warehouse.queues import TaskQueues
+from sim_warehouse.view import RobotArrays, action_mask, build_view
 from wms_scheduler.observation import OBSERVATIONS, encode, observation_size
 from wms_scheduler.policies import (
     HEURISTICS,
@@ -18,9 +21,7 @@ from wms_scheduler.policies import (
     nearest,
     random_policy,
 )
-from wms_scheduler.queues import IDLE, RETRIEVAL, STORAGE, TaskQueues
 from wms_scheduler.reward import Q_ZERO_CLIP, RewardConfig, reward
-from wms_scheduler.view import RobotArrays, action_mask, build_view
 
 LAYOUT = Layout(P=4, Q=5)
 

@@ -23,10 +23,11 @@ import numpy as np
 
 from sim_warehouse.config import WarehouseConfig
 from sim_warehouse.engine import BatchEngine
+from sim_warehouse.kinds import N_ACTIONS
+from sim_warehouse.view import action_mask
 
 from .observation import encode, observation_size
 from .reward import RewardConfig, reward
-from .view import N_ACTIONS, action_mask
 
 
 class WarehouseVecEnv:

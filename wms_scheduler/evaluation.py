@@ -37,15 +37,15 @@ from typing import NamedTuple
 import numpy as np
 
 from sim_warehouse.config import ConfigError, WarehouseConfig
+from sim_warehouse.stats import mean_ci
 from sim_warehouse.theory import service_means_s
-from wms_tools.stats import mean_ci
+from sim_warehouse.view import SlotView
 
 from .observation import observation_size
 from .policies import HEURISTICS, Policy, make_policy
 from .reward import RewardConfig
 from .runner import run_policy
 from .trainer import EVAL_SEED_BASE, agent_policy, load_agent
-from .view import SlotView
 
 _GROUPS_PER_SEED = 1000  # engines one evaluation may use before its seeds reach the next seed's
 

@@ -27,8 +27,8 @@ from fed_server.rounds import RoundAnnouncement
 from fed_server.signing import KeyFileError, load_key, load_public_key
 from fed_server.validation import default_max_bytes
 from fed_server.weights import Architecture, ModelWeights, load_weights
+from ros_adapters import convert_fed, qos
 from sim_warehouse.config import ConfigError
-from wms_tools import qos, ros_fed
 
 FED_DEFAULTS = {"fed.enabled": False, "fed.keys_dir": "", "fed.wait_timeout_s": 120.0}
 
@@ -67,7 +67,7 @@ class FedLink:
 
     # Federation callbacks (their own thread) ----------------------------------------
     def on_round(self, msg: FedRound) -> None:
-        ann = ros_fed.msg_to_round(msg)
+        ann = convert_fed.msg_to_round(msg)
         with self.cond:
             self.announcement = ann
             if self.sent is not None and self.sent.round == ann.round and self.m in ann.selected:
@@ -76,7 +76,7 @@ class FedLink:
 
     def on_global(self, msg: ModelWeightsMsg) -> None:
         try:
-            weights = ros_fed.msg_to_weights(msg, self.max_bytes)
+            weights = convert_fed.msg_to_weights(msg, self.max_bytes)
         except ValueError as e:
             self.node.log.warning("global_oversized", f"global model refused: {e}")
             return
@@ -136,4 +136,4 @@ class FedLink:
         self.node.get_logger().info(f"round {n}: {done}")
 
     def publish(self, update: ModelWeights) -> None:
-        self.pub.publish(ros_fed.weights_to_msg(update, time.time()))
+        self.pub.publish(convert_fed.weights_to_msg(update, time.time()))

@@ -26,7 +26,12 @@ from rclpy.executors import (
 from rclpy.node import Node
 from wms_msgs.msg import AssignmentArray, QueueState, WarehouseReport
 
+from ros_adapters import convert, qos
+from ros_adapters.node_main import run_node
+from ros_adapters.once_logger import OnceLogger
+from ros_adapters.params import declare, warehouse_config
 from sim_warehouse.config import ConfigError
+from sim_warehouse.kinds import N_ACTIONS
 from wms_scheduler.fed_link import FED_DEFAULTS, FedLink
 from wms_scheduler.observation import observation_size
 from wms_scheduler.policies import HEURISTICS, make_policy
@@ -34,10 +39,6 @@ from wms_scheduler.ppo import PPO, PPOConfig
 from wms_scheduler.reward import RewardConfig
 from wms_scheduler.scheduler import Scheduler
 from wms_scheduler.trainer import OnlineLearner, agent_policy, load_agent_for, save_checkpoint
-from wms_scheduler.view import N_ACTIONS
-from wms_tools import qos, ros_convert, ros_params
-from wms_tools.logging_once import OnceLogger
-from wms_tools.node_main import run_node
 
 MODES = ("act", "learn")
 PPO_FIELDS = {k: v.default for k, v in PPOConfig.__dataclass_fields__.items()
@@ -52,8 +53,8 @@ NODE_DEFAULTS = {"policy": "fcfs_fastest", "policy_seed": -1, "observation": "pa
 class WmsScheduler(Node):
     def __init__(self):
         super().__init__("wms_scheduler")
-        self.cfg = ros_params.warehouse_config(self)
-        p = ros_params.declare(self, NODE_DEFAULTS)
+        self.cfg = warehouse_config(self)
+        p = declare(self, NODE_DEFAULTS)
         self.opts = p
         try:
             reward_cfg = RewardConfig(p["reward.kind"], float(p["reward.k1"]),
@@ -153,13 +154,13 @@ class WmsScheduler(Node):
             self.wait_for_readers()
             if self.fed is not None:
                 self.fed.start()
-        decision, notes = self.scheduler.decide(ros_convert.msg_to_report(msg))
+        decision, notes = self.scheduler.decide(convert.msg_to_report(msg))
         for code, text in notes:
             self.log.warning(code, text)
-        stamp = ros_convert.from_time(msg.header.stamp)
-        self.assign_pub.publish(ros_convert.assignments_to_msg(
+        stamp = convert.from_time(msg.header.stamp)
+        self.assign_pub.publish(convert.assignments_to_msg(
             decision.slot, self.cfg.warehouse_id, stamp, decision.assignments))
-        self.queue_pub.publish(ros_convert.queue_stats_to_msg(
+        self.queue_pub.publish(convert.queue_stats_to_msg(
             decision.stats, self.cfg.warehouse_id, stamp))
 
     def on_update(self, u: dict) -> None:

@@ -22,9 +22,8 @@ import numpy as np
 
 from sim_warehouse import layout as travel
 from sim_warehouse.config import Layout
-
-from .queues import RETRIEVAL, STORAGE
-from .view import SlotView
+from sim_warehouse.kinds import RETRIEVAL, STORAGE
+from sim_warehouse.view import SlotView
 
 OBSERVATIONS = ("paper", "rich", "per_robot")
 

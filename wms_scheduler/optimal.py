@@ -44,10 +44,11 @@ import numpy as np
 from scipy import stats
 
 from sim_warehouse.config import Layout, WarehouseConfig
+from sim_warehouse.kinds import IDLE, RETRIEVAL, STORAGE
+from sim_warehouse.queues import TaskQueues
+from sim_warehouse.view import RobotArrays, SlotView, action_mask, build_view
 
 from .policies import Policy
-from .queues import IDLE, RETRIEVAL, STORAGE, TaskQueues
-from .view import RobotArrays, SlotView, action_mask, build_view
 
 MAX_ROBOTS = 4
 """2^K busy masks and 2^K start masks; the dense kernel has (q_max + 1)^2 4^K entries"""

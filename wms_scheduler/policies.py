@@ -23,9 +23,8 @@ import numpy as np
 
 from sim_warehouse import layout as travel
 from sim_warehouse.config import Layout
-
-from .queues import IDLE, RETRIEVAL, STORAGE
-from .view import SlotView
+from sim_warehouse.kinds import IDLE, RETRIEVAL, STORAGE
+from sim_warehouse.view import SlotView
 
 Policy = Callable[[SlotView, np.ndarray], np.ndarray]
 

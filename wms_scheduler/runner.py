@@ -12,10 +12,11 @@ import numpy as np
 
 from sim_warehouse.config import WarehouseConfig
 from sim_warehouse.engine import BatchEngine
+from sim_warehouse.kinds import IDLE
+from sim_warehouse.view import action_mask
 
 from .policies import Policy
 from .reward import RewardConfig, reward
-from .view import action_mask
 
 
 class SlotRecord(NamedTuple):
@@ -69,7 +70,7 @@ def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed:
             q_sum += step.queue_after.sum(1)
             r_sum += r
             busy_sum += busy
-            go = step.dispatch.kind != 0
+            go = step.dispatch.kind != IDLE
             wait_sum += np.where(go, view.now_s - step.dispatch.arrival_s, 0.0).sum(1)
             waits += go.sum(1)
             arrived += step.arrivals.sum(1)

@@ -14,12 +14,13 @@ from typing import NamedTuple
 import numpy as np
 
 from sim_warehouse.config import WarehouseConfig
+from sim_warehouse.kinds import RETRIEVAL, STORAGE
+from sim_warehouse.queues import TaskQueues
+from sim_warehouse.view import RobotArrays, action_mask, build_view
 from sim_warehouse.world import Assignment, Report, Tasks
 
 from .policies import Policy
-from .queues import RETRIEVAL, STORAGE, TaskQueues
 from .reward import RewardConfig, reward
-from .view import RobotArrays, action_mask, build_view
 
 
 class QueueStats(NamedTuple):

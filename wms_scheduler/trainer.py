@@ -18,13 +18,13 @@ import numpy as np
 import torch
 
 from sim_warehouse.config import Layout, WarehouseConfig
+from sim_warehouse.view import SlotView
 
 from .env import WarehouseVecEnv
 from .observation import encode, observation_size
 from .policies import Policy
 from .ppo import PPO, PPOConfig
 from .reward import RewardConfig
-from .view import SlotView
 
 #: evaluation seeds start here; training seeds stay far below it
 EVAL_SEED_BASE = 1_000_000

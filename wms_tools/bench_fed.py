@@ -127,7 +127,7 @@ class _Client:
 
         from fed_server.validation import default_max_bytes
         from fed_server.weights import Architecture
-        from wms_tools import qos
+        from ros_adapters import qos
 
         self.m, self.key, self.agent, self.server_key = m, key, agent, server_key
         self.arch = Architecture.of_agent(agent)
@@ -160,7 +160,7 @@ class _Client:
             self.executor.spin_once(timeout_sec=0.1)
 
     def on_round(self, msg) -> None:
-        from wms_tools.ros_fed import msg_to_round
+        from ros_adapters.convert_fed import msg_to_round
 
         ann = msg_to_round(msg)
         with self.cond:
@@ -169,7 +169,7 @@ class _Client:
 
     def on_global(self, msg) -> None:
         from fed_server.client import check_global
-        from wms_tools.ros_fed import msg_to_weights
+        from ros_adapters.convert_fed import msg_to_weights
 
         # this thread's CPU time: the clients' threads share the process's cores and GIL,
         # so their wall times overlap
@@ -195,7 +195,7 @@ class _Client:
 
     def update_message(self, round_: int):
         from fed_server.client import make_update
-        from wms_tools.ros_fed import weights_to_msg
+        from ros_adapters.convert_fed import weights_to_msg
 
         u = make_update(self.agent, self.m, round_, SAMPLES_PER_UPDATE, self.key)
         return weights_to_msg(u, time.time())
@@ -229,9 +229,9 @@ def _agents(warehouses: list[int]) -> dict:
     agents would add seconds to every run)."""
     import torch
 
+    from sim_warehouse.kinds import N_ACTIONS
     from wms_scheduler.observation import observation_size
     from wms_scheduler.ppo import PPO, PPOConfig
-    from wms_scheduler.view import N_ACTIONS
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the WMS nodes and the server build theirs
@@ -294,7 +294,7 @@ def bench_network(n_warehouses: int, m_bar: int, rounds: int, domain_id: int, se
 
     from fed_server.node import TICK_S
     from fed_server.weights import Architecture
-    from wms_tools import qos
+    from ros_adapters import qos
 
     pause = random.Random(seed)
     warehouses = list(range(1, n_warehouses + 1))
@@ -371,7 +371,7 @@ def bench_network(n_warehouses: int, m_bar: int, rounds: int, domain_id: int, se
                         len(selected) * SAMPLES_PER_UPDATE:
                     # lost on the way: no rejection is logged, the round ends at its deadline
                     hint = (f"; M-bar {m_bar} > depth {qos.FED_UPDATES.depth} of the server's "
-                            "keep-last reader of /fed/local_weights (wms_tools/qos.py)"
+                            "keep-last reader of /fed/local_weights (ros_adapters/qos.py)"
                             if m_bar > qos.FED_UPDATES.depth else "")
                     raise RuntimeError(
                         f"fed bench, {n_warehouses} warehouses: round {r} averaged "

@@ -71,11 +71,11 @@ import numpy as np
 from sim_warehouse import layout as travel
 from sim_warehouse.config import WarehouseConfig
 from sim_warehouse.engine import BatchEngine
+from sim_warehouse.kinds import IDLE, RETRIEVAL, STORAGE
+from sim_warehouse.stats import mean_ci
 from sim_warehouse.theory import hetero_exact_lq
+from sim_warehouse.view import action_mask
 from wms_scheduler.policies import fcfs_fastest
-from wms_scheduler.queues import RETRIEVAL, STORAGE
-from wms_scheduler.view import action_mask
-from wms_tools.stats import mean_ci
 
 MODELS = ("route", "exponential")
 SIMULATORS = ("engine", "simpy", "ciw")
@@ -316,7 +316,7 @@ def engine_replications(setup: PeerSetup, n: int | None = None) -> list[dict]:
         now = view.now_s
         step = engine.step(fcfs_fastest(view, action_mask(view)))
         d = step.dispatch
-        go = d.kind != 0
+        go = d.kind != IDLE
         a = d.arrival_s
         integral += np.where(go, np.clip(min(now, hi) - np.maximum(a, lo), 0.0, None), 0.0).sum(1)
         in_win = go & (a >= lo)

@@ -340,7 +340,7 @@ def run_trainer(spec: RunSpec, timeout_s: float = 1800) -> dict:
 
 
 def _ci(x) -> dict:
-    from wms_tools.stats import mean_ci
+    from sim_warehouse.stats import mean_ci
 
     m, half = mean_ci(x)
     return {"mean": m, "ci95_half": half}

@@ -30,6 +30,7 @@ from rich.console import Console
 from rich.table import Table
 
 from sim_warehouse.config import ConfigError, load_preset
+from sim_warehouse.stats import batch_means_ci
 from sim_warehouse.theory import warehouse_analysis
 from wms_scheduler.evaluation import evaluate, resolve_policies
 from wms_scheduler.policies import HEURISTICS, make_policy
@@ -38,7 +39,6 @@ from wms_scheduler.runner import run_policy
 from wms_scheduler.trainer import WarehouseLearner
 from wms_tools import cmd_keys, graph, workspace
 from wms_tools.cmd_launch import new_run_dir
-from wms_tools.stats import batch_means_ci
 
 
 def parser() -> argparse.ArgumentParser:

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from sim_warehouse.config import load_preset
+from sim_warehouse.stats import mean_ci
 from sim_warehouse.theory import warehouse_analysis
-from wms_tools.stats import mean_ci
 
 GRID = tuple(range(1, 7))   # lambda_I and lambda_O per minute, Figs 7-8
 

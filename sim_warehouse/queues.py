@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-IDLE, STORAGE, RETRIEVAL = 0, 1, 2  # per-robot action; STORAGE/RETRIEVAL = TaskArrival.KIND_*
+from .kinds import IDLE, RETRIEVAL, STORAGE
 
 
 class Dispatch(NamedTuple):

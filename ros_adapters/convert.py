@@ -16,6 +16,7 @@ from wms_msgs.msg import (
     WarehouseReport,
 )
 
+from sim_warehouse.kinds import RETRIEVAL, STORAGE
 from sim_warehouse.world import Assignment, Completions, Report, Robots, Tasks
 from wms_scheduler.scheduler import QueueStats
 
@@ -45,8 +46,8 @@ def _msgs_to_tasks(msgs) -> Tasks:
 
 def report_to_msg(r: Report, frame_id: str) -> WarehouseReport:
     msg = WarehouseReport(slot=r.slot, warehouse_id=r.warehouse_id, slot_s=r.slot_s,
-                          queue_storage=int((r.waiting.kind == 1).sum()),
-                          queue_retrieval=int((r.waiting.kind == 2).sum()),
+                          queue_storage=int((r.waiting.kind == STORAGE).sum()),
+                          queue_retrieval=int((r.waiting.kind == RETRIEVAL).sum()),
                           rejected_assignments=r.rejected_total, missed_slots=r.missed_total,
                           rejection_reasons=r.rejection_reasons)
     msg.header.stamp = to_time(r.now_s)

@@ -16,7 +16,7 @@ from wms_msgs.msg import TensorSpec as TensorSpecMsg
 
 from fed_server.rounds import RoundAnnouncement
 from fed_server.weights import ModelWeights, TensorSpec
-from wms_tools.ros_convert import from_time, to_time
+from ros_adapters.convert import from_time, to_time
 
 
 def weights_to_msg(w: ModelWeights, stamp_s: float) -> ModelWeightsMsg:

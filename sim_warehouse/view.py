@@ -11,9 +11,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .queues import IDLE, RETRIEVAL, STORAGE, TaskQueues
-
-N_ACTIONS = 3  # per free robot: IDLE, STORAGE, RETRIEVAL
+from .kinds import IDLE, N_ACTIONS, RETRIEVAL, STORAGE
+from .queues import TaskQueues
 
 
 class RobotArrays(NamedTuple):
