@@ -403,7 +403,7 @@ def _queue_block(lam: float, mus: np.ndarray, mus_by_type: list[float], counts: 
 
 
 def warehouse_analysis(cfg: WarehouseConfig) -> dict:
-    """Everything :mod:`wms_tools.cmd_analyze` shows for one warehouse, as plain JSON data.
+    """Everything :mod:`wms_tools.cli.analyze` shows for one warehouse, as plain JSON data.
 
     Rates per second unless a key says per_min. Queue values are mean numbers of waiting
     tasks, None where rho >= 1 (infinite). The top-level queue keys use the route model's

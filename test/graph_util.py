@@ -9,7 +9,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from wms_tools import workspace
+from wms_tools.launch import workspace
 
 ROOT = workspace.ROOT
 PAPER = str(ROOT / "config" / "paper.yaml")

@@ -12,7 +12,7 @@ import pytest
 from sim_warehouse import layout as travel
 from sim_warehouse.config import load_preset
 from sim_warehouse.kinds import RETRIEVAL, STORAGE
-from wms_tools import workspace
+from wms_tools.launch import workspace
 
 ROOT = workspace.ROOT
 SIMULATORS = ("engine", "simpy", "ciw")
@@ -118,7 +118,7 @@ def test_the_three_simulators_agree(quick, model):
 def test_peer_route_table_is_layout_route_m():
     """The peers' service time of a task is layout.route_m over the robot's speed, and the
     robot ends where route_m says."""
-    from wms_tools.bench_peers import _Model
+    from wms_tools.bench.peers import _Model
 
     cfg = load_preset("paper_heavy")[0]
     m = _Model(cfg, "route")
@@ -182,7 +182,7 @@ def test_ppo_section(quick):
 
 
 def test_learning_verdict():
-    from wms_tools.bench_ppo import learning_verdict
+    from wms_tools.bench.ppo import learning_verdict
 
     assert learning_verdict({"mean": 0.05, "ci95_half": 0.1}) == "same"
     assert learning_verdict({"mean": 0.2, "ci95_half": 0.1}) == "ours_better"  # peer queues more
@@ -193,7 +193,7 @@ def test_learning_verdict():
 def test_sb3_gets_our_network_and_objective():
     """The SB3 peers are built with our Table I network: the same parameter shapes, layer
     by layer, and the hyperparameters mapped so that the loss is the same."""
-    from wms_tools.cmd_bench import ensure_requirements
+    from wms_tools.cli.bench import ensure_requirements
 
     ensure_requirements()  # SB3 comes with the bench, not with requirements.txt
     import torch
@@ -202,7 +202,7 @@ def test_sb3_gets_our_network_and_objective():
 
     from wms_scheduler.env import WarehouseEnv
     from wms_scheduler.ppo import PPO
-    from wms_tools.bench_ppo import ppo_config, sb3_kwargs, sb3_normalizer
+    from wms_tools.bench.ppo import ppo_config, sb3_kwargs, sb3_normalizer
 
     cfg = load_preset("paper")[0]
     c = ppo_config(0)
@@ -287,8 +287,8 @@ def test_fed_section(quick):
 def test_fed_helpers():
     import os
 
-    from wms_tools.bench_fed import _cpu_s, _quantile
-    from wms_tools.cmd_bench import _networks
+    from wms_tools.bench.fed import _cpu_s, _quantile
+    from wms_tools.cli.bench import _networks
 
     xs = [0.3, 0.1, 0.7, 0.2, 0.5]
     for q in (0.0, 0.5, 0.9, 1.0):

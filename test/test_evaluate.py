@@ -28,7 +28,7 @@ from wms_scheduler.policies import fcfs_fastest, make_policy
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.runner import run_policy
 from wms_scheduler.trainer import WarehouseLearner, agent_policy, load_agent, train_seed
-from wms_tools import cmd_evaluate
+from wms_tools.cli import evaluate as cmd_evaluate
 
 PAPER = load_preset("paper")
 W1, W2 = PAPER[0], PAPER[1]

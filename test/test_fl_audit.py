@@ -14,7 +14,7 @@ from fed_server.aggregation import aggregate
 from fed_server.signing import load_allow_list, load_public_key
 from fed_server.validation import check_authentic
 from fed_server.weights import ModelWeights, TensorSpec
-from wms_tools import workspace
+from wms_tools.launch import workspace
 
 ROUNDS = 2
 SLOTS = 256 * ROUNDS + 10   # updates (and rounds) at slots 256 and 512

@@ -29,7 +29,7 @@ from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.reward import RewardConfig
 from wms_scheduler.runner import run_policy
 from wms_scheduler.trainer import EVAL_SEED_BASE, WarehouseLearner, agent_policy
-from wms_tools import cmd_optimal
+from wms_tools.cli import optimal as cmd_optimal
 
 Z = 4.0  # two-sided; P(|N(0,1)| > 4) = 6e-5: a seeded pass is no luck of the draw
 Z_CONFIDENCE = 1 - 2 * stats.norm.sf(Z)

@@ -1,6 +1,6 @@
 """MCAP recording and replay: rosbag2 (Jazzy) layout, read back by third-party readers.
 
-Unit tests of wms_tools.mcap_ros2 (schema text, QoS YAML, metadata), then real processes
+Unit tests of wms_tools.recording.mcap_ros2 (schema text, QoS YAML, metadata), then real processes
 on their own ROS domains: a publisher, two recorders (one stopped by SIGTERM, one by
 SIGINT) read back with mcap + mcap-ros2-support, and a replay into a raw subscriber.
 """
@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from wms_tools import mcap_ros2 as bag
-from wms_tools import workspace
+from wms_tools.launch import workspace
+from wms_tools.recording import mcap_ros2 as bag
 
 WMS = str(workspace.ROOT / "wms")
 REPORT, QUEUE, WEIGHTS = "/warehouse_1/report", "/warehouse_1/queue", "/fed/global_weights"

@@ -9,7 +9,8 @@ import subprocess
 
 import pytest
 
-from wms_tools import cmd_reproduce, workspace
+from wms_tools.cli import reproduce as cmd_reproduce
+from wms_tools.launch import workspace
 
 FIGURES = ("fig4_reward.png", "fig5_queue.png", "fig6_bounds.png", "fig7_fl_grid.png",
            "fig8_dl_grid.png")

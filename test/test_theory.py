@@ -15,7 +15,7 @@ import pytest
 from sim_warehouse import theory as T
 from sim_warehouse.config import ConfigError, Layout, RobotType, WarehouseConfig, load_preset
 from sim_warehouse.layout import STORAGE, mean_route_m, route_m
-from wms_tools import cmd_analyze
+from wms_tools.cli import analyze as cmd_analyze
 
 PAPER = Layout()   # P=10, Q=20, R=S=2, a=2, l_s=2.4, w_s=1.2
 LAYOUTS = [PAPER, Layout(P=1, Q=1), Layout(P=3, Q=7, R=1, S=4, aisle_m=1.5),

@@ -8,7 +8,8 @@ import subprocess
 
 from sim_warehouse.config import load_preset
 from wms_scheduler.trainer import load_agent_for
-from wms_tools import cmd_train, workspace
+from wms_tools.cli import train as cmd_train
+from wms_tools.launch import workspace
 
 WMS = str(workspace.ROOT / "wms")
 

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from wms_tools import workspace
+from wms_tools.cli import COMMANDS
+from wms_tools.launch import workspace
 
 ROOT = workspace.ROOT
 WMS = str(ROOT / "wms")
@@ -46,11 +47,12 @@ def wms(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedPr
 def test_help_lists_every_subcommand():
     out = wms("--help", env=_bare_env())
     assert out.returncode == 0, out.stderr
-    for name in workspace.COMMANDS:
+    for name in COMMANDS:
         assert f"\n  {name} " in out.stdout, name
     # every listed command has its module, and every module is listed
-    modules = {f.stem.removeprefix("cmd_") for f in (workspace.ROOT / "wms_tools").glob("cmd_*.py")}
-    assert set(workspace.COMMANDS) == modules
+    cli = workspace.ROOT / "wms_tools" / "cli"
+    modules = {f.stem for f in cli.glob("*.py")} - {"__init__", "common"}
+    assert set(COMMANDS) == modules
     assert {"setup", "test", "demo", "run", "launch", "analyze", "bench"} <= modules
 
 
@@ -61,17 +63,12 @@ def test_bad_usage_exits_2(argv):
     assert out.stdout == ""
 
 
-@pytest.mark.parametrize("command", sorted(workspace.COMMANDS))
+@pytest.mark.parametrize("command", sorted(COMMANDS))
 def test_subcommand_help(command):
-    """Implemented commands answer --help with argparse usage; the rest say so and exit 1."""
+    """Every command answers --help with its argparse usage."""
     out = wms(command, "--help")
-    module = ROOT / "wms_tools" / f"cmd_{command}.py"
-    if module.exists():
-        assert out.returncode == 0, out.stderr
-        assert out.stdout.startswith(f"usage: wms {command}"), out.stdout
-    else:
-        assert out.returncode == 1
-        assert out.stderr.strip() == f"wms {command}: not implemented yet"
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith(f"usage: wms {command}"), out.stdout
 
 
 def test_run_missing_executable_one_line_listing_the_others():
@@ -187,7 +184,8 @@ def test_wms_msgs_importable_under_runtime_env():
 def test_workspace_module_is_stdlib_only():
     """The launcher imports it with the system python before the venv exists."""
     base = getattr(sys, "_base_executable", sys.executable)
-    code = f"import sys; sys.path.insert(0, {str(ROOT)!r}); import wms_tools.workspace"
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); "
+            "import wms_tools.launch.workspace, wms_tools.cli")
     out = subprocess.run([base, "-I", "-S", "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
 

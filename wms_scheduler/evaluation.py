@@ -25,7 +25,7 @@ policy influences, so two calls with the same configurations and seed give every
 the same arrivals, episode by episode (common random numbers): per-episode differences
 between policies (``samples``) are paired.
 
-No ROS, no argparse; ``wms_tools.cmd_evaluate`` is the command line around it.
+No ROS, no argparse; ``wms_tools.cli.evaluate`` is the command line around it.
 """
 
 from __future__ import annotations

@@ -12,8 +12,9 @@ import argparse
 import json
 import sys
 
-from sim_warehouse.config import ConfigError, load_preset
+from sim_warehouse.config import load_preset
 from sim_warehouse.theory import SERVICE_MEAN_MODELS, warehouse_analysis
+from wms_tools.cli.common import parse_rates, run_command
 
 PROG = "wms analyze"
 
@@ -94,17 +95,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--rates", metavar="LI,LO",
                    help="override every warehouse's lambda_I,lambda_O [tasks/min]")
     return p
-
-
-def parse_rates(text: str) -> tuple[float, float]:
-    parts = text.split(",")
-    try:
-        if len(parts) != 2:
-            raise ValueError
-        li, lo = (float(x) for x in parts)
-    except ValueError:
-        raise ConfigError(f"--rates: {text!r}: expected two numbers LI,LO (tasks/min)") from None
-    return li, lo
 
 
 def analyze(preset: str, rates: tuple[float, float] | None = None) -> dict:
@@ -225,18 +215,9 @@ def _print_table(result: dict) -> None:
                   highlight=False)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = _parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:           # --help (0) or a usage error (2, already printed)
-        return exc.code if isinstance(exc.code, int) else 2
-    try:
-        rates = parse_rates(args.rates) if args.rates is not None else None
-        result = analyze(args.preset, rates)
-    except ConfigError as exc:
-        print(f"{PROG}: {exc}", file=sys.stderr)
-        return 2
+def _run(args: argparse.Namespace) -> int:
+    rates = parse_rates(args.rates) if args.rates is not None else None
+    result = analyze(args.preset, rates)
     for w in result["warehouses"]:
         for msg in w["warnings"]:
             level = "warning" if msg.startswith("unstable:") else "note"
@@ -246,6 +227,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         _print_table(result)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(PROG, _parser(), _run, argv)
 
 
 if __name__ == "__main__":

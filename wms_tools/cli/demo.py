@@ -37,12 +37,14 @@ from wms_scheduler.policies import HEURISTICS, make_policy
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.runner import run_policy
 from wms_scheduler.trainer import WarehouseLearner
-from wms_tools import cmd_keys, graph, workspace
-from wms_tools.cmd_launch import new_run_dir
+from wms_tools.cli import COMMANDS
+from wms_tools.cli.common import new_run_dir, run_command
+from wms_tools.launch import graph
+from wms_tools.launch.keys import create as create_keys
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wms demo", description=workspace.COMMANDS["demo"],
+    p = argparse.ArgumentParser(prog="wms demo", description=COMMANDS["demo"],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__)
     p.add_argument("--preset", default="paper", help="preset (default paper)")
@@ -123,16 +125,11 @@ def print_table(rows: list[dict], slots: int, slot_s: float, console: Console) -
                   "routes (SCV ~0.17) and 5 s slots (a robot waits for the next slot).")
 
 
-def main(argv: list[str]) -> int:
-    args = parser().parse_args(argv)
+def _run(args: argparse.Namespace) -> int:
     console = Console(stderr=False)
-    try:
-        configs = load_preset(args.preset)
-        if args.slots < 1:
-            raise ConfigError(f"--slots: {args.slots}: must be >= 1")
-    except ConfigError as e:
-        print(f"wms demo: {e}", file=sys.stderr)
-        return 2
+    configs = load_preset(args.preset)
+    if args.slots < 1:
+        raise ConfigError(f"--slots: {args.slots}: must be >= 1")
     out = args.out or new_run_dir()
     if args.mode == "fl":
         return federated_demo(args, configs, out, console)
@@ -158,13 +155,17 @@ def main(argv: list[str]) -> int:
     return 0
 
 
+def main(argv: list[str]) -> int:
+    return run_command("wms demo", parser(), _run, argv)
+
+
 ROLLOUT = 256
 
 
 def federated_demo(args, configs, out: Path, console: Console) -> int:
     recording = out / "recording.mcap"
     keys = out / "keys"
-    cmd_keys.create(keys, ["fed_server", *(c.name for c in configs)], force=False)
+    create_keys(keys, ["fed_server", *(c.name for c in configs)], force=False)
     learn = graph.LearnOptions(out, seed=0, rollout_steps=ROLLOUT, keys_dir=keys)
     nodes = graph.graph_from_preset(args.preset, slots=args.slots, record=recording,
                                     mode="fl", learn=learn)

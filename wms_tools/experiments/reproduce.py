@@ -111,17 +111,14 @@ def optimum_job(plan: Plan, out: Path) -> dict:
 
 def _optimum(job: dict, plan: Plan) -> dict:
     """./wms optimal's exact values beside PPO's mean queue (long runs from empty)."""
-    import argparse
-
     from wms_scheduler import optimal as opt
     from wms_scheduler.evaluation import resolve_policies
     from wms_scheduler.runner import run_policy
     from wms_scheduler.trainer import EVAL_SEED_BASE
-    from wms_tools import cmd_optimal
+    from wms_tools.experiments.optimum import optimum
 
-    exact = cmd_optimal.optimal(argparse.Namespace(preset="small", warehouse=None, rates=None,
-                                                   q_max=opt.DEFAULT_Q_MAX))
     configs = load_preset("small")
+    exact = optimum(configs[0], opt.DEFAULT_Q_MAX)
     (policy,), _ = resolve_policies(job["dir"], configs)   # most probable action
     summary, _ = run_policy(configs * plan.optimum_copies, policy, plan.optimum_slots,
                             EVAL_SEED_BASE, warmup=plan.optimum_slots // 6)

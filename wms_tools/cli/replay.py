@@ -1,19 +1,20 @@
 """./wms replay FILE [--rate R] [--loop] [--topics T ...] [--start-offset S] [--delay D]
 [--wait-for-subscribers N]: republish an MCAP recording, as `ros2 bag play` does, in this
-process (wms_tools.replay).
+process (wms_tools.recording.replay).
 """
 
 from __future__ import annotations
 
 import argparse
 
-from wms_tools import replay, workspace
+from wms_tools.cli import COMMANDS
+from wms_tools.recording import replay
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="wms replay",
-        description=workspace.COMMANDS["replay"],
+        description=COMMANDS["replay"],
         epilog="Each topic is published with its recorded type and QoS, every message as "
         "its recorded bytes at its recorded time (divided by --rate). Publishes on the "
         "ROS_DOMAIN_ID of the environment. Exit codes: 0 ok, 2 bad usage or a file that is "

@@ -1,7 +1,7 @@
 """./wms reproduce: the paper's section IV from data: FL vs DL, figures, results.
 
 Trains FL (Alg. 2) and DL on a preset's warehouses for every seed, in-process with the
-graph's code (wms_tools/reproduce.py says how), evaluates every policy on held-out seeds
+graph's code (wms_tools/experiments/reproduce.py says how), evaluates every policy on held-out seeds
 and over the rate grid of Figs 7-8, and writes to --out (default runs/<UTC time>):
 
   results.json   every number behind the figures and the tables, with the plan, commit
@@ -19,18 +19,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from sim_warehouse.config import ConfigError, load_preset
-from wms_tools import plots, reproduce, workspace
-from wms_tools.cmd_launch import new_run_dir
+from wms_tools.cli import COMMANDS
+from wms_tools.cli.common import new_run_dir, run_command
+from wms_tools.experiments import plots, reproduce
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wms reproduce", description=workspace.COMMANDS["reproduce"],
+    p = argparse.ArgumentParser(prog="wms reproduce", description=COMMANDS["reproduce"],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__)
     p.add_argument("--quick", action="store_true", help="fewer seeds, updates and episodes")
@@ -57,20 +57,15 @@ FIGURES = {
 }
 
 
-def main(argv: list[str]) -> int:
-    args = parser().parse_args(argv)
+def _run(args: argparse.Namespace) -> int:
     plan = reproduce.QUICK if args.quick else reproduce.Plan()
-    try:
-        load_preset(args.preset)
-        for key in ("seeds", "updates"):
-            value = getattr(args, key)
-            if value is not None:
-                if value < 1:
-                    raise ConfigError(f"--{key}: {value}: must be >= 1")
-                plan = dataclasses.replace(plan, **{key: value})
-    except ConfigError as e:
-        print(f"wms reproduce: {e}", file=sys.stderr)
-        return 2
+    load_preset(args.preset)
+    for key in ("seeds", "updates"):
+        value = getattr(args, key)
+        if value is not None:
+            if value < 1:
+                raise ConfigError(f"--{key}: {value}: must be >= 1")
+            plan = dataclasses.replace(plan, **{key: value})
     out = args.out or new_run_dir()
     out.mkdir(parents=True, exist_ok=True)
     with Progress(TextColumn("[bold]reproduce"), BarColumn(),
@@ -83,6 +78,10 @@ def main(argv: list[str]) -> int:
     print(f"wms reproduce: {out}/RESULTS.md, results.json, fig4-8 PNGs "
           f"({results['wall_s']:.0f} s)")
     return 0
+
+
+def main(argv: list[str]) -> int:
+    return run_command("wms reproduce", parser(), _run, argv)
 
 
 def write_outputs(results: dict, out: Path) -> None:

@@ -69,7 +69,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from wms_tools import workspace
+from wms_tools.launch import workspace
 
 NETWORKS = ((3, 3), (30, 30))
 """(warehouses, M-bar): the paper's network with every warehouse selected (the server's

@@ -18,7 +18,7 @@ ros     Lockstep over ROS: one sim_warehouse and one wms_scheduler (paper wareho
         shutdown are not in it; the total wall time of the graph is given beside it.
 peers   One warehouse (config/paper_heavy.yaml warehouse 1, rho ~ 0.875) as an M/G/K
         queue simulated by our engine, SimPy and Ciw, for the same number of tasks; see
-        wms_tools/bench_peers.py for how each models it and how the queue is measured.
+        wms_tools/bench/peers.py for how each models it and how the queue is measured.
         Two comparisons: service from position-dependent routes ("route", the engine's
         model) and exponential service ("exponential", with the exact CTMC value).
 ppo     PPO training on config/paper.yaml warehouse 1: our PPO (on the batched engine, and
@@ -26,12 +26,12 @@ ppo     PPO training on config/paper.yaml warehouse 1: our PPO (on the batched e
         on the same Gymnasium env, same network and hyperparameters, each trainer in its
         own process: env-steps/s, the time split (env / rest of rollout / updates), peak
         RSS, and the trained policies' mean queue on the same evaluation seeds; the
-        verdict on the 3x target against MaskablePPO. See wms_tools/bench_ppo.py.
+        verdict on the 3x target against MaskablePPO. See wms_tools/bench/ppo.py.
 fed     Federated rounds over ROS: the real fed_server process (signed) and emulated WMSs
         in the bench process, for the paper's 3 warehouses (M-bar 3) and for 30 (M-bar
         10): round latency from the last update sent to every client holding the checked
         global (median, p90), bytes per round (serialized updates and global), the
-        server's CPU and wall time per round. See wms_tools/bench_fed.py.
+        server's CPU and wall time per round. See wms_tools/bench/fed.py.
 
 Timings depend on the machine and its load: the JSON carries the machine's facts and
 every measurement's parameters, and nothing here asserts a time.
@@ -56,7 +56,8 @@ import tracemalloc
 from datetime import UTC, datetime
 from pathlib import Path
 
-from wms_tools import workspace
+from wms_tools.cli import COMMANDS
+from wms_tools.launch import workspace
 
 SECTIONS = ("engine", "ros", "peers", "ppo", "fed")
 REQUIREMENTS = workspace.ROOT / "requirements-bench.txt"
@@ -251,7 +252,7 @@ def default_domain_id() -> int:
 
 
 def bench_ros(quick: bool, domain_id: int, slots: int | None = None) -> dict:
-    from wms_tools import graph
+    from wms_tools.launch import graph
 
     slots = slots or SIZES["ros_slots"][1 if quick else 0]
     nodes = [n for n in graph.graph_from_preset("paper", slots=slots, record=None)
@@ -294,7 +295,7 @@ def bench_ros(quick: bool, domain_id: int, slots: int | None = None) -> dict:
 # Peers -------------------------------------------------------------------------------
 def bench_peers(quick: bool, seed: int, tasks: int | None, replications: int | None) -> dict:
     from sim_warehouse.config import load_preset
-    from wms_tools import bench_peers as bp
+    from wms_tools.bench import peers as bp
 
     pick = 1 if quick else 0
     tasks = tasks or SIZES["peer_tasks"][pick]
@@ -303,7 +304,7 @@ def bench_peers(quick: bool, seed: int, tasks: int | None, replications: int | N
     out = {"notes": {
         "model": "paper_heavy warehouse 1: M/G/K, non-idling FCFS, oldest task to the fastest "
                  "free robot; Ciw and SimPy model positions and routes exactly (see "
-                 "wms_tools/bench_peers.py)",
+                 "wms_tools/bench/peers.py)",
         "engine_slot": f"the engine runs with slot_s = {bp.PEER_SLOT_S} s, not 5 s: slotting "
                        "adds up to a slot of waiting per task and of busy time per service",
         "lq": "time-average number of tasks waiting (arrived, not yet in service) over "
@@ -327,7 +328,7 @@ def bench_peers(quick: bool, seed: int, tasks: int | None, replications: int | N
 
 # PPO ---------------------------------------------------------------------------------
 def bench_ppo(quick: bool, seed: int, updates: int | None, envs: int | None) -> dict:
-    from wms_tools import bench_ppo as bp
+    from wms_tools.bench import ppo as bp
 
     pick = 1 if quick else 0
     spec = bp.RunSpec(trainer="", envs=envs or SIZES["ppo_envs"][pick],
@@ -341,7 +342,7 @@ def bench_ppo(quick: bool, seed: int, updates: int | None, envs: int | None) -> 
 # Federation --------------------------------------------------------------------------
 def bench_fed(quick: bool, seed: int, domain_id: int, rounds: int | None,
               networks: tuple[tuple[int, int], ...] | None) -> dict:
-    from wms_tools import bench_fed as bf
+    from wms_tools.bench import fed as bf
 
     return bf.compare(rounds or SIZES["fed_rounds"][1 if quick else 0], domain_id, seed,
                       log=lambda msg: print(f"wms bench: {msg}", file=sys.stderr, flush=True),
@@ -365,7 +366,7 @@ def _networks(text: str) -> tuple[tuple[int, int], ...]:
 # Command -----------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="wms bench", description=workspace.COMMANDS["bench"],
+        prog="wms bench", description=COMMANDS["bench"],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Sections: engine (runner slots/s at N = 1 and 1024, memory), ros (lockstep\n"
                "slots/s of one sim + one WMS), peers (the same M/G/K warehouse in our engine,\n"

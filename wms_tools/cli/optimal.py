@@ -14,8 +14,9 @@ import sys
 from sim_warehouse.config import ConfigError, load_preset
 from wms_scheduler import optimal as opt
 from wms_scheduler.policies import HEURISTICS
-from wms_tools import workspace
-from wms_tools.cmd_analyze import parse_rates
+from wms_tools.cli import COMMANDS
+from wms_tools.cli.common import parse_rates, run_command
+from wms_tools.experiments.optimum import optimum
 
 PROG = "wms optimal"
 
@@ -64,7 +65,7 @@ this MDP cannot model, e.g. route service or more than {opt.MAX_ROBOTS} robots).
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=workspace.COMMANDS["optimal"],
+    p = argparse.ArgumentParser(prog=PROG, description=COMMANDS["optimal"],
                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="small", metavar="NAME_OR_PATH",
                    help="preset name (config/<name>.yaml) or a YAML path (default: small)")
@@ -93,52 +94,11 @@ def _config(args):
     return cfg
 
 
-def optimal(args) -> dict:
+def optimal(args: argparse.Namespace) -> dict:
     """The --json object (ConfigError or ModelError on input the MDP cannot take)."""
-    cfg = _config(args)
-    mdp = opt.SlotMDP.from_config(cfg, args.q_max)
-    sol = opt.solve(mdp)
-    best = opt.evaluate(mdp, sol.start)
-    policies = []
-    for name in (*HEURISTICS, "slowest_free"):
-        try:
-            start = (opt.slowest_free(mdp) if name == "slowest_free"
-                     else opt.heuristic_start(mdp, name))
-        except opt.ModelError as exc:
-            policies.append({"name": name, "mean_queue": None, "gap": None,
-                             "same_as_optimum": False, "at_cut": None, "note": str(exc)})
-            continue
-        ev = opt.evaluate(mdp, start)
-        policies.append({"name": name, "mean_queue": ev.mean_queue,
-                         "gap": ev.mean_queue / best.mean_queue - 1,
-                         "same_as_optimum": bool((start == sol.start).all()),
-                         "at_cut": ev.at_cut,
-                         "note": "reference, not a heuristic" if name == "slowest_free" else ""})
-    exact = [p for p in policies if p["mean_queue"] is not None and p["name"] in HEURISTICS]
-    top = min(exact, key=lambda p: p["mean_queue"]) if exact else None
-    tied = [p["name"] for p in exact if top and p["mean_queue"] <= top["mean_queue"] * (1 + 1e-12)]
-    return {
-        "preset": str(args.preset), "warehouse": cfg.name,
-        "rates_override": list(parse_rates(args.rates)) if args.rates else None,
-        "q_max": mdp.q_max, "states": mdp.n_states, "slot_s": cfg.slot_s,
-        "lambda_per_min": float(cfg.rate_per_s.sum() * 60), "load": mdp.load,
-        "robots": [{"robot": mdp.robot_name(k), "type": cfg.fleet[k],
-                    "speed_mps": float(cfg.speeds_mps[k]),
-                    "mean_service_s": float(mdp.mean_service_s[k]),
-                    "p_done": float(mdp.p_done[k])} for k in range(mdp.k)],
-        "optimal": {"mean_queue": best.mean_queue, "gain_lower": sol.gain - sol.gain_error,
-                    "gain_upper": sol.gain + sol.gain_error, "iterations": sol.iterations,
-                    "seconds": sol.seconds, "converged": sol.converged, "at_cut": best.at_cut,
-                    "dropped_per_slot": best.dropped_per_slot,
-                    "idle_while_waiting": best.idle_while_waiting,
-                    "utilization": best.utilization},
-        "policies": policies,
-        "best_heuristic": ({"name": top["name"], "tied": tied, "mean_queue": top["mean_queue"],
-                            "gap": top["gap"]} if top else None),
-        "thresholds": [{"busy": [mdp.robot_name(b) for b in t.busy],
-                        "robot": mdp.robot_name(t.robot), "starts_from_q": t.starts_from,
-                        "monotone": t.monotone} for t in opt.thresholds(mdp, sol.start)],
-    }
+    result = optimum(_config(args), args.q_max)
+    return {"preset": str(args.preset), "warehouse": result.pop("warehouse"),
+            "rates_override": list(parse_rates(args.rates)) if args.rates else None, **result}
 
 
 def _print(result: dict) -> None:
@@ -187,17 +147,8 @@ def _print(result: dict) -> None:
         print("  * not a threshold: the robot starts at that Q but not at every larger one")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = _parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:           # --help (0) or a usage error (2, already printed)
-        return exc.code if isinstance(exc.code, int) else 2
-    try:
-        result = optimal(args)
-    except (ConfigError, opt.ModelError) as exc:
-        print(f"{PROG}: {exc}", file=sys.stderr)
-        return 2
+def _run(args: argparse.Namespace) -> int:
+    result = optimal(args)
     if args.json:
         print(json.dumps(result, indent=2, allow_nan=False))
     else:
@@ -207,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
               "the best bound reached", file=sys.stderr)
         return 1
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(PROG, _parser(), _run, argv, errors=(ConfigError, opt.ModelError))
 
 
 if __name__ == "__main__":

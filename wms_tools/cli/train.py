@@ -34,12 +34,13 @@ from wms_scheduler.observation import OBSERVATIONS
 from wms_scheduler.ppo import NETWORKS, PPOConfig
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
 from wms_scheduler.trainer import WarehouseLearner, train_seed
-from wms_tools import plots, workspace
-from wms_tools.cmd_launch import new_run_dir
+from wms_tools.cli import COMMANDS
+from wms_tools.cli.common import new_run_dir, run_command
+from wms_tools.experiments import plots
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="wms train", description=workspace.COMMANDS["train"],
+    p = argparse.ArgumentParser(prog="wms train", description=COMMANDS["train"],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__)
     p.add_argument("--mode", choices=["dl", "fl"], default="dl",
@@ -112,21 +113,25 @@ def ppo_config(args) -> PPOConfig:
     return PPOConfig(seed=args.seed, hidden=args.hidden, **values)
 
 
-def main(argv: list[str]) -> int:
-    args = parser().parse_args(argv)
+def _checked(args: argparse.Namespace):
+    """The run's configurations; ConfigError with the one line of any bad value."""
     try:
         configs = load_preset(args.preset)
         ppo = ppo_config(args)
         reward_cfg = RewardConfig(args.reward)
-        train_seed(args.seed, 0)   # in range, or the one-line error below
+        train_seed(args.seed, 0)   # in range, or the one-line error
         fed = FedConfig(m_bar=args.m_bar, local_epochs=args.local_epochs,
                         aggregation=args.aggregation, trim=args.trim, seed=args.seed)
-        for key in ("episodes", "envs", "threads"):
-            if getattr(args, key) < 1:
-                raise ConfigError(f"--{key}: {getattr(args, key)}: must be >= 1")
-    except (ConfigError, ValueError) as e:
-        print(f"wms train: {e}", file=sys.stderr)
-        return 2
+    except ValueError as exc:      # the cores' dataclasses refuse with ValueError too
+        raise ConfigError(str(exc)) from exc
+    for key in ("episodes", "envs", "threads"):
+        if getattr(args, key) < 1:
+            raise ConfigError(f"--{key}: {getattr(args, key)}: must be >= 1")
+    return configs, ppo, reward_cfg, fed
+
+
+def _run(args: argparse.Namespace) -> int:
+    configs, ppo, reward_cfg, fed = _checked(args)
     torch.set_num_threads(args.threads)
     out = args.out or new_run_dir()
     out.mkdir(parents=True, exist_ok=True)
@@ -200,6 +205,10 @@ def main(argv: list[str]) -> int:
                                 f"seed {args.seed}")
     print(f"wms train: {out}/summary.json, training.png, warehouse_<m>/log.csv, checkpoint.pt")
     return 0
+
+
+def main(argv: list[str]) -> int:
+    return run_command("wms train", parser(), _run, argv)
 
 
 def _ids(ids) -> str:

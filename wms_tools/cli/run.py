@@ -11,7 +11,8 @@ import os
 import shlex
 import sys
 
-from wms_tools import workspace
+from wms_tools.cli import COMMANDS
+from wms_tools.launch import workspace
 
 EXIT_USAGE = 2
 
@@ -21,7 +22,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="wms run",
         usage="%(prog)s [-h] [--prefix CMD] package executable [args ...]",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description=workspace.COMMANDS["run"],
+        description=COMMANDS["run"],
         epilog="Arguments after the executable are passed to it unchanged, e.g.\n"
         "  ./wms run fed_wms sim_warehouse --ros-args -r __ns:=/warehouse_1 \\\n"
         "      --params-file config/paper.yaml",

@@ -13,7 +13,7 @@ the latched /fed/ messages to a late recorder; keep_last 100). SIGINT and SIGTER
 what is already queued is taken, then the file's metadata record, summary and footer are
 written. Log time is the DDS receive time, publish time the writer's source timestamp
 (Jazzy's rclpy passes both to a two-argument callback), sequence counts per topic from 1.
-The file format lives in wms_tools.mcap_ros2.
+The file format lives in wms_tools.recording.mcap_ros2.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from rclpy.qos import (
 )
 from rclpy.signals import SignalHandlerOptions
 
-from wms_tools import mcap_ros2 as bag
+from wms_tools.recording import mcap_ros2 as bag
 
 INTERNAL_TOPICS = {"/rosout", "/parameter_events"}
 

@@ -1,6 +1,6 @@
 """./wms record [-o FILE] [--topics T ...]: record the graph to MCAP until Ctrl-C or SIGTERM.
 
-Runs the recorder node (wms_tools.recorder) in this process, on the ROS_DOMAIN_ID of the
+Runs the recorder node (wms_tools.recording.recorder) in this process, on the ROS_DOMAIN_ID of the
 environment; the file is what rosbag2 (Jazzy) writes with its mcap storage plugin.
 """
 
@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import argparse
 
-from wms_tools import recorder, workspace
+from wms_tools.cli import COMMANDS
+from wms_tools.recording import recorder
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="wms record",
-        description=workspace.COMMANDS["record"],
+        description=COMMANDS["record"],
         epilog="Stops on Ctrl-C or SIGTERM, after writing the file's summary and its "
         "rosbag2 metadata record. Read it with ./wms replay, mcap-ros2-support or any "
         "MCAP tool. Exit codes: 0 ok, 2 bad usage or an output that exists.",

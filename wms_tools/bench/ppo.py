@@ -326,9 +326,9 @@ def run_child(spec: RunSpec) -> dict:
 # Parent: every trainer in its own process ----------------------------------------------
 def run_trainer(spec: RunSpec, timeout_s: float = 1800) -> dict:
     """run_child(spec) in a fresh Python process; its JSON is the last line it prints."""
-    from wms_tools import workspace
+    from wms_tools.launch import workspace
 
-    cmd = [sys.executable, "-m", "wms_tools.bench_ppo", json.dumps(asdict(spec))]
+    cmd = [sys.executable, "-m", "wms_tools.bench.ppo", json.dumps(asdict(spec))]
     env = workspace.runtime_env(os.environ)
     env["OMP_NUM_THREADS"] = str(spec.threads)  # before torch starts its pools
     run = subprocess.run(cmd, cwd=workspace.ROOT, env=env, capture_output=True, text=True,

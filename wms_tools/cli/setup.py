@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import platform
 
-from wms_tools import workspace
+from wms_tools.cli import COMMANDS
+from wms_tools.launch import workspace
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="wms setup", description=workspace.COMMANDS["setup"])
+    parser = argparse.ArgumentParser(prog="wms setup", description=COMMANDS["setup"])
     parser.add_argument(
         "-v", "--verbose", action="store_true", help="show the output of pip and cmake"
     )

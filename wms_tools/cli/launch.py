@@ -4,28 +4,19 @@ from __future__ import annotations
 
 import argparse
 import sys
-from datetime import UTC, datetime
 from pathlib import Path
 
 from sim_warehouse.config import ConfigError, preset_params
 from wms_scheduler.policies import HEURISTICS
-from wms_tools import cmd_keys, graph, workspace
-
-
-def new_run_dir(root: Path = workspace.ROOT / "runs") -> Path:
-    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
-    path = root / stamp
-    n = 1
-    while path.exists():
-        n += 1
-        path = root / f"{stamp}-{n}"
-    path.mkdir(parents=True)
-    return path
+from wms_tools.cli import COMMANDS
+from wms_tools.cli.common import new_run_dir, run_command
+from wms_tools.launch import graph
+from wms_tools.launch.keys import create as create_keys
 
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="wms launch", description=workspace.COMMANDS["launch"],
+        prog="wms launch", description=COMMANDS["launch"],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="A preset (config/<name>.yaml) gives a sim_warehouse and a wms_scheduler per\n"
                "warehouse, in namespace /warehouse_<m>, and a recorder. A graph file (.yaml with\n"
@@ -75,7 +66,7 @@ def build(args) -> tuple[list[graph.NodeSpec], Path]:
         if args.mode == "fl" and keys is None:
             keys = out / "keys"
             names = ["fed_server", *(f"warehouse_{m}" for m in preset_params(args.graph))]
-            cmd_keys.create(keys, names, force=False)
+            create_keys(keys, names, force=False)
             print(f"wms launch: new keys for this run in {keys}", file=sys.stderr)
         learn = graph.LearnOptions(out, args.seed, args.rollout_steps, args.local_epochs,
                                    args.m_bar, keys)
@@ -85,12 +76,11 @@ def build(args) -> tuple[list[graph.NodeSpec], Path]:
     return nodes, out
 
 
-def main(argv: list[str]) -> int:
-    args = parser().parse_args(argv)
-    try:
-        nodes, out = build(args)
-    except ConfigError as e:
-        print(f"wms launch: {e}", file=sys.stderr)
-        return 2
+def _run(args: argparse.Namespace) -> int:
+    nodes, out = build(args)
     print(f"wms launch: {len(nodes)} nodes, files in {out}", file=sys.stderr)
     return graph.Supervisor(nodes, out / "logs").run()
+
+
+def main(argv: list[str]) -> int:
+    return run_command("wms launch", parser(), _run, argv)

@@ -9,7 +9,7 @@ of a new process can take seconds (about 3 s here, Fast DDS's announcement perio
 volatile message published before a subscriber matched is lost to it.
 
 One publisher per recorded topic, of the type named by its schema, with the recorded QoS
-(wms_tools.mcap_ros2.replay_qos); each message's recorded CDR bytes are published as they
+(wms_tools.recording.mcap_ros2.replay_qos); each message's recorded CDR bytes are published as they
 are, at its log time relative to the start, divided by `rate`. SIGINT and SIGTERM stop it.
 A file that is not a readable ros2 recording is a one-line error and exit 2.
 """
@@ -30,8 +30,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 
-from wms_tools import mcap_ros2 as bag
-from wms_tools.recorder import to_profile
+from wms_tools.recording import mcap_ros2 as bag
+from wms_tools.recording.recorder import to_profile
 
 WAIT_LIMIT_S = 30.0
 

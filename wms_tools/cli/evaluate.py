@@ -17,8 +17,8 @@ from sim_warehouse.theory import warehouse_analysis
 from wms_scheduler.evaluation import METRICS, evaluate, resolve_policies
 from wms_scheduler.policies import HEURISTICS
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
-from wms_tools import workspace
-from wms_tools.cmd_analyze import parse_rates
+from wms_tools.cli import COMMANDS
+from wms_tools.cli.common import parse_rates, run_command
 
 PROG = "wms evaluate"
 
@@ -70,7 +70,7 @@ Exit status: 0 ok, 2 bad usage or bad input (one line naming the key and the val
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=workspace.COMMANDS["evaluate"],
+    p = argparse.ArgumentParser(prog=PROG, description=COMMANDS["evaluate"],
                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", required=True, metavar="NAME_OR_PATH",
                    help="heuristic name, checkpoint file or `./wms train` run directory")
@@ -207,17 +207,11 @@ def _print_table(result: dict) -> None:
                   "(see --help).", highlight=False)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = _parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:           # --help (0) or a usage error (2, already printed)
-        return exc.code if isinstance(exc.code, int) else 2
+def _prepare_and_run(args: argparse.Namespace) -> int:
     try:
         prepared = prepare(args)
     except ValueError as exc:           # ConfigError and the checkpoint loader's reasons
-        print(f"{PROG}: {exc}", file=sys.stderr)
-        return 2
+        raise ConfigError(str(exc)) from exc
     result = run(args, prepared)
     for w in result["warehouses"]:
         for msg in w["warnings"]:
@@ -228,6 +222,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         _print_table(result)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(PROG, _parser(), _prepare_and_run, argv)
 
 
 if __name__ == "__main__":

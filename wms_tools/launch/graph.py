@@ -26,7 +26,7 @@ from pathlib import Path
 import yaml
 
 from sim_warehouse.config import ConfigError, WarehouseConfig, preset_params, preset_path
-from wms_tools import workspace
+from wms_tools.launch import workspace
 
 PACKAGE = "fed_wms"
 

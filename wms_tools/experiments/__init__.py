@@ -1,0 +1,1 @@
+"""Experiments: the paper's reproduction, its figures and report, the exact optimum beside PPO."""

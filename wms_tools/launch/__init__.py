@@ -1,0 +1,1 @@
+"""Launcher internals: the workspace set-up (stdlib only) and the graph supervisor."""

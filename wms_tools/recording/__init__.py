@@ -1,0 +1,1 @@
+"""Recording: the rosbag2-style MCAP codec, the recorder node and the replay node."""
