@@ -18,7 +18,6 @@ The file format lives in wms_tools.recording.mcap_ros2.
 
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 import time
@@ -28,7 +27,6 @@ from pathlib import Path
 import rclpy
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterUninitializedException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (
@@ -38,8 +36,8 @@ from rclpy.qos import (
     QoSProfile,
     ReliabilityPolicy,
 )
-from rclpy.signals import SignalHandlerOptions
 
+from ros_adapters.node_main import run_until_signal
 from wms_tools.recording import mcap_ros2 as bag
 
 INTERNAL_TOPICS = {"/rosout", "/parameter_events"}
@@ -147,31 +145,27 @@ class Recorder(Node):
             rclpy.spin_once(self, timeout_sec=0.05)
 
 
-def main(args=None, **defaults) -> int:
-    """Entry point; `defaults` (output, topics, expect_topics) are what `./wms record` passes."""
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+def record(stop: threading.Event, **defaults) -> None:
+    """Record until `stop` is set, then take what is queued and close the file."""
     try:
         node = Recorder(**defaults)
+    except FileExistsError as err:
+        raise bag.RecordingError(f"output exists, not overwriting: {err.filename}") from err
+    try:
         while not stop.is_set() and rclpy.ok():
             rclpy.spin_once(node, timeout_sec=0.1)
         node.drain()
-    except FileExistsError as err:
-        print(f"recorder: output exists, not overwriting: {err.filename}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
     finally:
-        if node is not None:
-            node.bag.close()
-            node.get_logger().info(f"wrote {node.bag.message_count} messages on "
-                                   f"{len(node.bag.topics)} topics to {node.bag.path}")  # fmt: skip
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+        node.bag.close()
+        node.get_logger().info(f"wrote {node.bag.message_count} messages on "
+                               f"{len(node.bag.topics)} topics to {node.bag.path}")  # fmt: skip
+        node.destroy_node()
+
+
+def main(args=None, **defaults) -> int:
+    """Entry point; `defaults` (output, topics, expect_topics) are what `./wms record` passes."""
+    return run_until_signal("recorder", lambda stop: record(stop, **defaults), args,
+                            errors=(bag.RecordingError,))
 
 
 if __name__ == "__main__":

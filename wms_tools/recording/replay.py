@@ -16,20 +16,17 @@ A file that is not a readable ros2 recording is a one-line error and exit 2.
 
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
 
-import rclpy
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterUninitializedException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 
+from ros_adapters.node_main import run_until_signal
 from wms_tools.recording import mcap_ros2 as bag
 from wms_tools.recording.recorder import to_profile
 
@@ -121,31 +118,23 @@ class Replayer(Node):
         return published
 
 
-def run(defaults: ReplayOptions, args=None) -> int:
-    """Replay in this process: 0 ok, 2 bad options or recording (one line on stderr)."""
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+def _replay(stop: threading.Event, defaults: ReplayOptions) -> None:
+    node = Replayer(defaults)
     try:
-        node = Replayer(defaults)
         problem = node.opts.check()
         if problem:
             raise bag.RecordingError(problem)
         node.open(bag.open_recording(node.opts.file))
         n = node.play(stop)
         node.get_logger().info(f"published {n} messages on {len(node.pubs)} topics")
-    except (bag.RecordingError, LookupError) as err:
-        print(f"replay: {err}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
     finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+        node.destroy_node()
+
+
+def run(defaults: ReplayOptions, args=None) -> int:
+    """Replay in this process: 0 ok, 2 bad options or recording (one line on stderr)."""
+    return run_until_signal("replay", lambda stop: _replay(stop, defaults), args,
+                            errors=(bag.RecordingError, LookupError))
 
 
 def main(args=None) -> int:
