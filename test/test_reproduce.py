@@ -9,7 +9,7 @@ import subprocess
 
 import pytest
 
-from wms_tools.cli import reproduce as cmd_reproduce
+from wms_tools.experiments import report
 from wms_tools.launch import workspace
 
 FIGURES = ("fig4_reward.png", "fig5_queue.png", "fig6_bounds.png", "fig7_fl_grid.png",
@@ -30,7 +30,7 @@ def test_every_figure_and_both_result_files_exist(quick):
     for name in FIGURES:
         assert (out / name).stat().st_size > 20_000, name
         assert name in results["figures"] and results["figures"][name].startswith("Fig")
-    assert (out / "RESULTS.md").read_text() == cmd_reproduce.markdown(results)
+    assert (out / "RESULTS.md").read_text() == report.markdown(results)
 
 
 def test_the_numbers_are_finite_and_plausible(quick):

@@ -1,0 +1,153 @@
+"""The reproduction's outputs from its results: results.json, Figs 4-8 and RESULTS.md, the
+verdicts on the paper's claims included. Everything here reads the results dict that
+:func:`wms_tools.experiments.reproduce.run` returns; nothing is measured again."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from wms_tools.experiments import plots
+
+FIGURES = {
+    "fig4_reward.png": "Fig 4: episode reward (eq 11) per episode, FL vs DL, mean and 95% band "
+                       "over {seeds} seeds, {updates} PPO updates per warehouse",
+    "fig5_queue.png": "Fig 5: mean tasks waiting per episode during training, FL vs DL, mean "
+                      "and 95% band over {seeds} seeds",
+    "fig6_bounds.png": "Fig 6: mean queue of the trained FL and DL policies (sampled actions, "
+                       "{eval_episodes} held-out episodes per seed, 95% CI over seeds) beside "
+                       "fcfs_fastest, nearest (95% CI over episodes), the eq 7 bound, the exact "
+                       "M/M/K value, eq 1 and the pooled lower bound",
+    "fig7_fl_grid.png": "Fig 7: mean queue of the FL policies over lambda_I x lambda_O in 1..6 "
+                        "per minute ({grid_episodes} episodes per point and seed, mean over "
+                        "seeds); x: rho >= 1",
+    "fig8_dl_grid.png": "Fig 8: the same for the DL policies, on the same colour scale",
+}
+
+
+def write_outputs(results: dict, out: Path) -> None:
+    plan = results["plan"]
+    results["figures"] = {f: c.format(**plan) for f, c in FIGURES.items()}
+    results["verdict"] = verdict(results)
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    title = f"preset {results['preset']}, {plan['seeds']} seeds, commit {results['commit']}"
+    plots.band_curves(results["curves"], "reward", "episode reward", out / "fig4_reward.png",
+                      f"Fig 4: reward, {title}")
+    plots.band_curves(results["curves"], "queue", "mean tasks waiting", out / "fig5_queue.png",
+                      f"Fig 5: queue, {title}")
+    plots.policies_and_bounds(results["evaluation"], results["theory"], out / "fig6_bounds.png",
+                              f"Fig 6: trained policies, heuristics and bounds, {title}")
+    grid = results["grid"]
+    vmax = max(max(max(row) for row in g) for mode in ("fl", "dl") for g in grid[mode].values())
+    plots.rate_grids(grid, "fl", vmax, out / "fig7_fl_grid.png", f"Fig 7: FL, {title}")
+    plots.rate_grids(grid, "dl", vmax, out / "fig8_dl_grid.png", f"Fig 8: DL, {title}")
+    (out / "RESULTS.md").write_text(markdown(results))
+
+
+def _overlap(a: dict, b: dict) -> bool:
+    return abs(a["mean"] - b["mean"]) <= _h(a) + _h(b)
+
+
+def _h(x: dict) -> float:
+    h = x.get("ci95")
+    return 0.0 if h is None or h != h else h   # NaN (one seed): no interval
+
+
+def verdict(results: dict) -> list[str]:
+    """Plain sentences, computed from the numbers."""
+    ev = results["evaluation"]
+    lines = []
+    for name in results["warehouses"]:
+        fl, dl = ev["fl"][name], ev["dl"][name]
+        best = min(("fcfs_fastest", "nearest"), key=lambda k: ev[k][name]["mean"])
+        better = "FL below DL" if fl["mean"] < dl["mean"] else "FL not below DL"
+        lines.append(
+            f"{name}: {better} by {abs(fl['mean'] - dl['mean']):.3f} tasks "
+            f"({'intervals overlap' if _overlap(fl, dl) else 'intervals apart'}); best "
+            f"heuristic {best} {ev[best][name]['mean']:.3f}: FL "
+            f"{'within' if _overlap(fl, ev[best][name]) else 'outside'} its interval, DL "
+            f"{'within' if _overlap(dl, ev[best][name]) else 'outside'}.")
+    grid = results["grid"]
+    wins = sum(f < d for name in results["warehouses"]
+               for rf, rd in zip(grid["fl"][name], grid["dl"][name]) for f, d in zip(rf, rd))
+    total = len(results["warehouses"]) * len(grid["rates_per_min"]) ** 2
+    lines.append(f"Off the training rates (Figs 7-8): FL's queue below DL's at {wins} of "
+                 f"{total} grid points.")
+    o = results["optimum"]
+    b = o["best_heuristic"]
+    lines.append(f"Small instance: PPO {o['ppo']['gap']:+.2%} from the optimum "
+                 f"({o['ppo']['mean']:.4f} +- {o['ppo']['ci95']:.4f} vs {o['optimal']:.4f}); "
+                 f"best heuristic {b['name']} {b['gap']:+.2%}.")
+    mixed = results["per_robot"]["mixed_fleets"]["evaluation"]
+    for name in mixed["fl"]:
+        fl, dl = mixed["fl"][name], mixed["dl"][name]
+        lines.append(f"Mixed fleets, {name}: per-robot FL {_pm(fl)} vs DL {_pm(dl)} "
+                     f"({'intervals overlap' if _overlap(fl, dl) else 'intervals apart'}); "
+                     f"nearest {_pm(mixed['nearest'][name])}.")
+    return lines
+
+
+def _pm(x: dict) -> str:
+    h = x.get("ci95")
+    return f"{x['mean']:.3f}" + ("" if h is None or h != h else f" +- {h:.3f}")
+
+
+def markdown(results: dict) -> str:
+    plan, ev, th = results["plan"], results["evaluation"], results["theory"]
+    out = [f"# Results: preset {results['preset']}", "",
+           f"Generated by `./wms reproduce` from results.json. Commit {results['commit']}; "
+           f"{plan['seeds']} seeds; {plan['updates']} PPO updates per warehouse "
+           f"({plan['envs']} parallel copies x {plan['rollout_steps']} steps each); FL with "
+           f"Omega = {plan['omega']}, M-bar = {plan['m_bar']}; training "
+           f"{results['train_wall_s']:.0f} s, all {results['wall_s']:.0f} s.", "",
+           "Mean tasks waiting after each decision, held-out episodes; FL and DL: mean over "
+           "seeds +- 95% CI over seeds (each seed's policy sampling its actions over "
+           f"{plan['eval_episodes']} episodes); heuristics: +- 95% CI over episodes.", ""]
+    for name in results["warehouses"]:
+        out += [f"## {name} (rho {th[name]['rho']:.3f})", "", "| policy or bound | mean queue |",
+                "|---|---|"]
+        for key, label in (("fl", "FL"), ("dl", "DL"), ("fcfs_fastest", "fcfs_fastest"),
+                           ("nearest", "nearest")):
+            out.append(f"| {label} | {_pm(ev[key][name])} |")
+        for key, label in (("eq7_lq", "eq 7 bound"), ("ctmc_lq", "exact M/M/K (CTMC)"),
+                           ("eq1_lq", "eq 1 approximation"),
+                           ("pooled_lq_lower", "pooled-server lower bound")):
+            out.append(f"| {label} | {th[name][key]:.3f} |")
+        out.append("")
+    out += ["## Ablation: Omega (local epochs) and M-bar (warehouses per round)", "",
+            "| Omega | M-bar | seeds | " + " | ".join(results["warehouses"]) + " |",
+            "|---|---|---|" + "---|" * len(results["warehouses"])]
+    for row in results["ablation"]:
+        out.append(f"| {row['omega']} | {row['m_bar']} | {row['seeds']} | "
+                   + " | ".join(_pm(row["queue"][n]) for n in results["warehouses"]) + " |")
+    pr = results["per_robot"]
+    mixed = pr["mixed_fleets"]
+    out += ["", "## Past the paper: one model for any fleet size", "",
+            "A per-robot agent (`--network per_robot --observation per_robot`: weights shared "
+            "over robots, so its shapes do not depend on the fleet size) on "
+            "config/mixed_fleets.yaml, whose warehouses federate although their fleets differ; "
+            f"{plan['per_robot_seeds']} seeds.", "",
+            "| warehouse | robots | rho | FL per-robot | DL per-robot | fcfs_fastest | nearest |",
+            "|---|---|---|---|---|---|---|"]
+    for name, k in mixed["fleets"].items():
+        e = mixed["evaluation"]
+        out.append(f"| {name} | {k} | {mixed['theory'][name]['rho']:.3f} | {_pm(e['fl'][name])} "
+                   f"| {_pm(e['dl'][name])} | {_pm(e['fcfs_fastest'][name])} "
+                   f"| {_pm(e['nearest'][name])} |")
+    out += ["", "On the paper's warehouses, the per-robot model federated beside the paper's "
+            "fixed-size model (FL):", "",
+            "| warehouse | FL per-robot | FL fixed-size (MLP) |", "|---|---|---|"]
+    for name in results["warehouses"]:
+        out.append(f"| {name} | {_pm(pr['paper_fl']['fl'][name])} | {_pm(ev['fl'][name])} |")
+    o = results["optimum"]
+    out += ["", "## PPO against the optimum (config/small.yaml, exponential service)", "",
+            "| policy | mean queue | gap to the optimum |", "|---|---|---|",
+            f"| optimal (`./wms optimal`, exact) | {o['optimal']:.4f} | - |"]
+    for name, q in o["heuristics"].items():
+        if q is not None:
+            out.append(f"| {name} (exact) | {q:.4f} | {q / o['optimal'] - 1:+.2%} |")
+    out += [f"| PPO, {o['ppo']['updates']} updates (simulated, 95% CI) | {_pm(o['ppo'])} | "
+            f"{o['ppo']['gap']:+.2%} |", "", "## What the evidence says", "",
+            *(f"- {v}" for v in results["verdict"]), "",
+            "## Figures", "", *(f"- `{f}`: {c}" for f, c in results["figures"].items()), ""]
+    return "\n".join(out)
