@@ -23,7 +23,7 @@ from wms_msgs.msg import AssignmentArray, WarehouseReport
 from ros_adapters import convert, qos
 from ros_adapters.node_main import run_node
 from ros_adapters.once_logger import OnceLogger
-from ros_adapters.params import declare, warehouse_config
+from ros_adapters.params import declare, validate_on_set, warehouse_config
 from sim_warehouse.theory import warehouse_analysis
 from sim_warehouse.world import SimWorld
 
@@ -36,6 +36,7 @@ class SimWarehouse(Node):
         super().__init__("sim_warehouse")
         self.cfg = warehouse_config(self)
         self.opts = declare(self, NODE_DEFAULTS)
+        validate_on_set(self)   # the world and the slot loop are set up from them once
         self.world = SimWorld(self.cfg)
         self.log = OnceLogger(self.get_logger())
         for warning in warehouse_analysis(self.cfg)["warnings"]:

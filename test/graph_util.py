@@ -79,3 +79,20 @@ def spin_until(executor, predicate, timeout: float = 20.0) -> bool:
             return True
         executor.spin_once(timeout_sec=0.05)
     return predicate()
+
+
+def set_parameter(node, executor, target: str, name: str, value):
+    """Call the /<target>/set_parameters service of a running node with one parameter;
+    the SetParametersResult (successful, reason)."""
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    client = node.create_client(SetParameters, f"{target}/set_parameters")
+    try:
+        assert client.wait_for_service(timeout_sec=20), f"no {target}/set_parameters"
+        future = client.call_async(SetParameters.Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()]))
+        assert spin_until(executor, future.done, timeout=10), f"{target}: no answer"
+        return future.result().results[0]
+    finally:
+        node.destroy_client(client)

@@ -10,7 +10,15 @@ import time
 import numpy as np
 import pytest
 import torch
-from graph_util import graph_env, node_command, probe_node, spin_until, start, stop
+from graph_util import (
+    graph_env,
+    node_command,
+    probe_node,
+    set_parameter,
+    spin_until,
+    start,
+    stop,
+)
 
 from ros_adapters import qos
 from sim_warehouse.config import load_preset
@@ -108,8 +116,6 @@ def checkpoints(tmp_path_factory):
 
 
 def test_act_mode_schedules_and_refuses_a_bad_checkpoint_at_run_time(tmp_path, checkpoints):
-    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-    from rcl_interfaces.srv import SetParameters
     from wms_msgs.msg import QueueState
 
     env = graph_env()
@@ -125,16 +131,11 @@ def test_act_mode_schedules_and_refuses_a_bad_checkpoint_at_run_time(tmp_path, c
         try:
             assert spin_until(executor, lambda: len(queue) >= 50, timeout=60), (
                 (tmp_path / "wms.log").read_text()[-3000:])
-            client = node.create_client(SetParameters, "/warehouse_1/wms_scheduler/set_parameters")
-            assert client.wait_for_service(timeout_sec=10)
-            results = {}
-            for name in ("corrupt.pt", "small.pt", "w1.pt"):
-                value = ParameterValue(type=ParameterType.PARAMETER_STRING,
-                                       string_value=str(checkpoints / name))
-                future = client.call_async(SetParameters.Request(
-                    parameters=[Parameter(name="checkpoint", value=value)]))
-                assert spin_until(executor, future.done, timeout=10)
-                results[name] = future.result().results[0]
+            results = {name: set_parameter(node, executor, "/warehouse_1/wms_scheduler",
+                                           "checkpoint", str(checkpoints / name))
+                       for name in ("corrupt.pt", "small.pt", "w1.pt")}
+            results["nearest"] = set_parameter(node, executor, "/warehouse_1/wms_scheduler",
+                                               "policy", "nearest")
             seen = len(queue)
             assert spin_until(executor, lambda: len(queue) >= seen + 20, timeout=30)
             assert wms.poll() is None and sim.poll() is None   # both kept running
@@ -143,6 +144,8 @@ def test_act_mode_schedules_and_refuses_a_bad_checkpoint_at_run_time(tmp_path, c
     assert not results["corrupt.pt"].successful and "unreadable" in results["corrupt.pt"].reason
     assert not results["small.pt"].successful and "does not fit" in results["small.pt"].reason
     assert results["w1.pt"].successful
+    assert not results["nearest"].successful
+    assert "only a switch between heuristics" in results["nearest"].reason
     assert sum(m.dispatched_storage + m.dispatched_retrieval for m in queue.values()) > 0
 
 

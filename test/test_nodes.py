@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
+import functools
+import re
 import subprocess
 
 import numpy as np
 import pytest
-from graph_util import graph_env, node_command, probe_node, spin_until, start, stop
+from graph_util import (
+    graph_env,
+    node_command,
+    probe_node,
+    set_parameter,
+    spin_until,
+    start,
+    stop,
+)
 
 from ros_adapters import qos
-from sim_warehouse.config import load_preset
+from sim_warehouse.config import WarehouseConfig, load_preset
+from sim_warehouse.theory import warehouse_analysis
 from wms_scheduler.policies import make_policy
 from wms_scheduler.runner import run_policy
 
@@ -164,6 +175,36 @@ def test_wms_survives_duplicate_and_missing_reports(tmp_path):
     assert "rebuilt from its waiting list" in log
 
 
+def test_parameter_changes_at_run_time_are_checked_and_refused_with_a_reason(tmp_path):
+    """Sim and WMS: a parameter read at start-up only is refused saying so; the WMS's one
+    run-time change, a switch of heuristic, is checked by the core first."""
+    env = graph_env()
+    with probe_node(env) as (node, executor):
+        wms = start(node_command("wms_scheduler"), env, tmp_path / "wms.log")
+        sim = start(node_command("sim_warehouse"), env, tmp_path / "sim.log")
+        try:
+            sim_set = functools.partial(set_parameter, node, executor,
+                                        "/warehouse_1/sim_warehouse")
+            wms_set = functools.partial(set_parameter, node, executor,
+                                        "/warehouse_1/wms_scheduler")
+            got = {"sim lockstep": sim_set("lockstep_timeout_s", 5.0),
+                   "wms slot_s": wms_set("slot_s", 1.0),
+                   "wms magic": wms_set("policy", "magic"),
+                   "wms ppo": wms_set("policy", "ppo"),
+                   "wms nearest": wms_set("policy", "nearest")}
+            assert wms.poll() is None and sim.poll() is None
+        finally:
+            stop(sim, wms)
+    refused = {k: r.reason for k, r in got.items() if not r.successful}
+    assert refused.keys() == {"sim lockstep", "wms slot_s", "wms magic", "wms ppo"}
+    assert refused["sim lockstep"].startswith("lockstep_timeout_s: read at start-up only")
+    assert refused["wms slot_s"].startswith("slot_s: read at start-up only")
+    assert refused["wms magic"] == ("policy: 'magic': unknown (known: random, "
+                                    "random_never_idle, fcfs_fastest, nearest, longest_queue)")
+    assert "only a switch between heuristics" in refused["wms ppo"]
+    assert "parameter change refused: policy: 'magic'" in (tmp_path / "wms.log").read_text()
+
+
 @pytest.mark.parametrize("param, value, key", [
     ("rate_storage_per_min", "-1.0", "rate_storage_per_min: -1.0"),
     ("slot_s", "0.0", "slot_s: 0.0"),
@@ -193,4 +234,10 @@ def test_unstable_rate_warns_with_rho(tmp_path):
     cmd = node_command("sim_warehouse", params_file=None, rate_storage_per_min=6.0,
                        rate_retrieval_per_min=6.0, startup_timeout_s=0.5)
     p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=30)
-    assert "rho" in p.stdout + p.stderr
+    # The unstable warning itself, not the note "unstable under eq 6's means ... stable
+    # under the route model (rho = ...)", which also names rho.
+    found = re.search(r"^\[WARN\] .*\]: unstable: rho = (\d+\.\d+) >= 1 ", p.stderr, re.M)
+    assert found, p.stderr
+    want = warehouse_analysis(WarehouseConfig(rate_storage_per_min=6.0,
+                                              rate_retrieval_per_min=6.0))["rho"]
+    assert want > 1 and found[1] == f"{want:.2f}", p.stderr

@@ -40,9 +40,9 @@ def test_vec_env_is_continuing_with_episode_windows():
     rng = np.random.default_rng(0)
     for t in range(1, 41):
         # mostly idle, so tasks pile up and stay across the windows' ends
-        kinds = rng.choice(3, (3, cfg.n_robots), p=[0.9, 0.05, 0.05]).astype(np.int8)
-        _, _, _, term, trunc, info = env.step(kinds)
-        step = plain.step(kinds)
+        actions = rng.choice(3, (3, cfg.n_robots), p=[0.9, 0.05, 0.05]).astype(np.int8)
+        _, _, _, term, trunc, info = env.step(actions)
+        step = plain.step(actions)
         assert not term.any() and not trunc.any()
         assert info["episode_end"] == (t % 10 == 0)
         np.testing.assert_array_equal(info["queue"], step.queue_after.sum(1))
@@ -149,3 +149,16 @@ def test_an_observation_of_the_wrong_size_is_refused():
     agent = PPO(8, [3, 3], SMALL)
     with pytest.raises(ValueError, match=r"observation shape \(1, 9\)"):
         agent.act(np.zeros((1, 9), np.float32))
+
+
+def test_an_update_takes_the_optimizer_steps_the_config_states():
+    # 16 steps x 5 environments = 80 samples: minibatches of 7 give 11 full and one of 3
+    cfg = PPOConfig(rollout_steps=16, minibatch_size=7, update_epochs=3, seed=0)
+    assert (cfg.batch_size(5), cfg.minibatches_per_epoch(5)) == (80, 12)
+    learner = WarehouseLearner.create(PAPER[0], 5, 0, cfg)
+    learner.rollout_and_update()
+    steps = {int(s["step"]) for s in learner.agent.optimizer.state.values()}
+    assert steps == {cfg.optimizer_steps_per_update(5)} == {36}
+    # the defaults' figures in the docstring: Table I with 8 environments, and the WMS node
+    assert PPOConfig().optimizer_steps_per_update(8) == 412
+    assert PPOConfig().optimizer_steps_per_update(1) == 52

@@ -17,8 +17,6 @@ import sys
 import time
 from pathlib import Path
 
-import torch
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import (
     MultiThreadedExecutor,
     SingleThreadedExecutor,
@@ -29,25 +27,22 @@ from wms_msgs.msg import AssignmentArray, QueueState, WarehouseReport
 from ros_adapters import convert, qos
 from ros_adapters.node_main import run_node
 from ros_adapters.once_logger import OnceLogger
-from ros_adapters.params import declare, warehouse_config
+from ros_adapters.params import declare, validate_on_set, warehouse_config
 from sim_warehouse.config import ConfigError
-from sim_warehouse.kinds import N_ACTIONS
 from wms_scheduler.fed_link import FED_DEFAULTS, FedLink
-from wms_scheduler.observation import observation_size
-from wms_scheduler.policies import HEURISTICS, make_policy
-from wms_scheduler.ppo import PPO, PPOConfig
+from wms_scheduler.policy_factory import (
+    POLICY_PARAMS,
+    RUNTIME_PARAMS,
+    make_wms_policy,
+    runtime_policy,
+)
 from wms_scheduler.reward import RewardConfig
 from wms_scheduler.scheduler import Scheduler
-from wms_scheduler.trainer import OnlineLearner, agent_policy, load_agent_for, save_checkpoint
+from wms_scheduler.trainer import save_checkpoint
 
-MODES = ("act", "learn")
-PPO_FIELDS = {k: v.default for k, v in PPOConfig.__dataclass_fields__.items()
-              if k not in ("hidden", "seed")}
-NODE_DEFAULTS = {"policy": "fcfs_fastest", "policy_seed": -1, "observation": "paper",
-                 "reward.kind": "paper", "reward.k1": 1.0, "reward.k2": 1.0,
-                 "mode": "act", "checkpoint": "", "checkpoint_every": 1, "torch_threads": 1,
-                 "wait_for_recorder": False, "startup_timeout_s": 60.0,
-                 **FED_DEFAULTS, **{f"ppo.{k}": v for k, v in PPO_FIELDS.items()}}
+NODE_DEFAULTS = {**POLICY_PARAMS, "reward.kind": "paper", "reward.k1": 1.0, "reward.k2": 1.0,
+                 "checkpoint_every": 1, "wait_for_recorder": False, "startup_timeout_s": 60.0,
+                 **FED_DEFAULTS}
 
 
 class WmsScheduler(Node):
@@ -61,87 +56,37 @@ class WmsScheduler(Node):
                                       float(p["reward.k2"]))
         except (ValueError, TypeError) as e:
             raise ConfigError(str(e)) from None
-        self.learner: OnlineLearner | None = None
-        self.fed: FedLink | None = None
         self.log = OnceLogger(self.get_logger())
-        self.saved_updates = 0
-        policy = self.make_policy(p)
+        wms = make_wms_policy(p, self.cfg, federated=p["fed.enabled"],
+                              on_update=self.on_update)
+        self.learner = wms.learner
+        self.saved_updates = self.learner.agent.updates if self.learner else 0
+        if wms.resumed:
+            self.get_logger().info(f"resuming from {p['checkpoint']} after "
+                                   f"{self.saved_updates} updates")
+        self.fed = (FedLink(self, self.learner.agent, self.cfg.warehouse_id, p)
+                    if p["fed.enabled"] else None)
         on_reward = self.learner.reward if self.learner else None
-        self.scheduler = Scheduler(self.cfg, policy, reward_cfg, on_reward)
+        self.scheduler = Scheduler(self.cfg, wms.policy, reward_cfg, on_reward)
         self.matched = False
-        self.add_on_set_parameters_callback(self.on_set_parameters)
+        validate_on_set(self, self.swap_policy, RUNTIME_PARAMS)
         self.assign_pub = self.create_publisher(AssignmentArray, "assignments", qos.SLOT_TOPICS)
         self.queue_pub = self.create_publisher(QueueState, "queue", qos.SLOT_TOPICS)
         self.create_subscription(WarehouseReport, "report", self.on_report, qos.SLOT_TOPICS)
         mode = f" ({p['mode']}, checkpoint {p['checkpoint']!r})" if p["policy"] == "ppo" else ""
         self.get_logger().info(f"{self.cfg.name}: policy {p['policy']}{mode}")
 
-    @property
-    def seed(self) -> int:
-        return self.opts["policy_seed"] if self.opts["policy_seed"] >= 0 else self.cfg.seed
-
-    def make_policy(self, p: dict):
-        """The start-up policy; ConfigError (exit 2, one line) for a bad name or checkpoint."""
-        if p["policy"] != "ppo":
-            if p["fed.enabled"]:
-                raise ConfigError(f"fed.enabled: true needs policy:=ppo, not {p['policy']!r}")
-            try:
-                return make_policy(p["policy"], self.cfg.layout, self.seed)
-            except ValueError as e:
-                raise ConfigError(f"{e} or 'ppo'") from None
-        if p["mode"] not in MODES:
-            raise ConfigError(f"mode: {p['mode']!r}: expected one of {', '.join(MODES)}")
-        if not isinstance(p["torch_threads"], int) or p["torch_threads"] < 1:
-            raise ConfigError(f"torch_threads: {p['torch_threads']!r}: must be an integer >= 1")
-        torch.set_num_threads(p["torch_threads"])
-        if p["fed.enabled"] and p["mode"] != "learn":
-            raise ConfigError("fed.enabled: true needs mode:=learn (a federated WMS trains)")
-        path = p["checkpoint"]
-        if p["mode"] == "act" or (path and Path(path).exists()):
-            try:
-                agent, observation = load_agent_for(path, self.cfg)
-            except ValueError as e:
-                raise ConfigError(f"checkpoint: {e}") from None
-            if p["mode"] == "act":
-                return agent_policy(agent, observation, self.cfg.layout)
-            self.get_logger().info(f"resuming from {path} after {agent.updates} updates")
-        else:
-            try:
-                config = PPOConfig(seed=self.seed, **{k: p[f"ppo.{k}"] for k in PPO_FIELDS})
-                obs_dim = observation_size(p["observation"], self.cfg.n_robots)
-            except (ValueError, TypeError) as e:
-                raise ConfigError(str(e)) from None
-            agent = PPO(obs_dim, [N_ACTIONS] * self.cfg.n_robots, config)
-            observation = p["observation"]
-        self.learner = OnlineLearner(agent, observation, self.cfg.layout, self.on_update)
-        if p["fed.enabled"]:
-            self.fed = FedLink(self, agent, self.cfg.warehouse_id, p)
-        self.saved_updates = agent.updates
-        return self.learner
-
-    def on_set_parameters(self, params) -> SetParametersResult:
-        ppo = self.opts["policy"] == "ppo"
-        changes = {}
-        for param in params:
-            if param.name == "policy" and not ppo and param.value in HEURISTICS:
-                changes["policy"] = make_policy(param.value, self.cfg.layout, self.seed)
-            elif param.name == "checkpoint" and ppo and self.opts["mode"] == "act":
-                try:
-                    agent, observation = load_agent_for(param.value, self.cfg)
-                except ValueError as e:
-                    self.get_logger().error(f"kept the previous policy: {e}")
-                    return SetParametersResult(successful=False, reason=str(e))
-                changes["policy"] = agent_policy(agent, observation, self.cfg.layout)
-            elif param.name == "policy":
-                return SetParametersResult(successful=False, reason=(
-                    f"policy: {param.value!r}: only a switch between heuristics "
-                    f"({', '.join(HEURISTICS)}) is possible at run time"))
-            elif param.name in NODE_DEFAULTS:
-                return SetParametersResult(successful=False,
-                                           reason=f"{param.name}: read at start-up only")
-        if "policy" in changes:
-            self.scheduler.policy = changes["policy"]
-        return SetParametersResult(successful=True)
+    def swap_policy(self, changes: dict) -> str | None:
+        """A policy or checkpoint change at run time: the core checks it and makes the
+        new policy, or gives the reason to refuse it (the old policy stays)."""
+        try:
+            policy = runtime_policy(changes, self.opts, self.cfg)
+        except ConfigError as e:
+            return str(e)
+        if policy is not None:
+            self.scheduler.policy = policy
+            self.opts.update(changes)
+        return None
 
     def on_report(self, msg: WarehouseReport) -> None:
         if msg.warehouse_id != self.cfg.warehouse_id or len(msg.robots) != self.cfg.n_robots:

@@ -1,18 +1,24 @@
 """PPO-clip for (multi-)discrete actions with invalid-action masking (paper section III-B).
 
 The agent is environment-agnostic: it sees float observations (N, D), per-dimension
-action masks (N, len(nvec), max(nvec)) and rewards (N,), and returns actions (N, len(nvec)).
-For the warehouse, nvec = [3] * K: per robot idle / storage / retrieval. A robot that is
-busy has only "idle" allowed, so its log-probability is 0 and its entropy 0: log-probs and
-entropy sum over the robots that can act.
+action masks (N, dims, width) and rewards (N,), and returns actions (N, dims). For the
+warehouse, dims = K robots of 3 choices each: idle / storage / retrieval. The network
+(PPOConfig.network, networks.py) owns every shape question; the normalisers are in
+normalize.py.
 
-Two networks (PPOConfig.network). "mlp" is Table I: the whole observation in, K x 3 logits
-out, so its shapes are those of one fleet size. "per_robot" shares its weights over robots
-(a Deep Sets / PointNet-style layer): the observation is G global values then K blocks of
-F values, one per robot; each robot's logits come from its own block, the global values
-and a mean and max pooled summary of the fleet, the value from the global values and the
-pooled summary. No shape depends on K, so one model acts on any fleet size and
-warehouses of different fleets can average their weights (FedAvg).
+What happens to a sample, in order:
+1. act(obs, mask): the observation is normalised by running statistics (updated while
+   learning), the network gives masked log-probabilities, an action is drawn (Gumbel-max
+   with the agent's own generator); obs, mask, action, its log-prob and V(obs) are kept.
+2. record(reward, terminated, truncated, final_obs): the raw reward is kept with the
+   running std of the discounted return at that step and, at a time limit, V(final obs)
+   (taken now, as the observation statistics move on).
+3. update(next_obs), once rollout_steps steps are in (Alg. 1 lines 6-8): rewards are
+   divided by their step's return std, a time-limited step gets + gamma V(final obs), GAE
+   gives advantages and returns (V(next_obs) bootstraps the last step), the (steps, N)
+   batch is flattened, then update_epochs passes over shuffled minibatches each take one
+   Adam step on the clipped surrogate (eqs 13-14), the clipped value loss (eq 15) and the
+   entropy bonus, with per-minibatch advantage normalisation and gradient clipping.
 
 Reads against Alg. 1 and CleanRL's ppo.py: rollout (Alg. 1 lines 3-5), GAE (line 6),
 clipped surrogate eqs 13-14 (line 7), value regression eq 15 (line 8).
@@ -26,9 +32,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from .networks import NETWORKS
+from .normalize import RunningMeanStd
 from .observation import PER_ROBOT_FEATURES
-
-NETWORKS = ("mlp", "per_robot")
 
 
 @dataclass
@@ -97,156 +103,40 @@ class PPOConfig:
             if not ok:
                 raise ValueError(f"ppo.{key}: {getattr(self, key)!r}: out of range")
 
+    # Derived values: they depend on the number N of parallel environments ------------
+    def batch_size(self, n_envs: int) -> int:
+        """Samples per update: rollout_steps * N."""
+        return self.rollout_steps * n_envs
 
-class RunningMeanStd:
-    """Running mean and variance (parallel algorithm of Chan et al.), float64."""
+    def minibatches_per_epoch(self, n_envs: int) -> int:
+        """Gradient steps per pass over a rollout; the last minibatch holds the remainder
+        (a minibatch of 1 sample skips advantage normalisation)."""
+        return -(-self.batch_size(n_envs) // self.minibatch_size)
 
-    def __init__(self, shape: tuple[int, ...], epsilon: float = 1e-4):
-        self.mean = np.zeros(shape)
-        self.var = np.ones(shape)
-        self.count = epsilon
-
-    def update(self, x: np.ndarray) -> None:
-        x = np.asarray(x, np.float64).reshape(-1, *self.mean.shape)
-        batch_mean, batch_var, n = x.mean(0), x.var(0), x.shape[0]
-        delta = batch_mean - self.mean
-        total = self.count + n
-        self.mean = self.mean + delta * n / total
-        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
-        self.var = m2 / total
-        self.count = total
-
-    def normalize(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
-        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip).astype(np.float32)
-
-    def state_dict(self) -> dict:
-        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": self.count}
-
-    def load_state_dict(self, d: dict) -> None:
-        self.mean, self.var, self.count = np.array(d["mean"]), np.array(d["var"]), float(d["count"])
-
-
-class BlockNormalizer:
-    """Running statistics of observations made of G global values and K blocks of F values:
-    the global values per dimension, the blocks per feature over every robot, so neither
-    the statistics nor their shapes depend on K."""
-
-    def __init__(self, n_global: int, n_block: int):
-        self.n_global, self.n_block = n_global, n_block
-        self.global_rms = RunningMeanStd((n_global,))
-        self.block_rms = RunningMeanStd((n_block,))
-
-    def update(self, x: np.ndarray) -> None:
-        self.global_rms.update(x[:, :self.n_global])
-        self.block_rms.update(x[:, self.n_global:])   # reshaped to (N K, F) rows
-
-    def normalize(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
-        blocks = x[:, self.n_global:].reshape(len(x), -1, self.n_block)
-        return np.concatenate([self.global_rms.normalize(x[:, :self.n_global], clip),
-                               self.block_rms.normalize(blocks, clip).reshape(len(x), -1)], 1)
-
-    def state_dict(self) -> dict:
-        return {"global": self.global_rms.state_dict(), "block": self.block_rms.state_dict()}
-
-    def load_state_dict(self, d: dict) -> None:
-        self.global_rms.load_state_dict(d["global"])
-        self.block_rms.load_state_dict(d["block"])
-
-
-def _mlp(sizes: list[int], out: int, out_gain: float) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [_init(nn.Linear(a, b), np.sqrt(2)), nn.Tanh()]
-    layers.append(_init(nn.Linear(sizes[-1], out), out_gain))
-    return nn.Sequential(*layers)
-
-
-def _init(layer: nn.Linear, gain: float) -> nn.Linear:
-    nn.init.orthogonal_(layer.weight, gain)
-    nn.init.constant_(layer.bias, 0.0)
-    return layer
-
-
-class ActorCritic(nn.Module):
-    """Table I: policy obs -> 128 tanh x3 -> logits; value obs -> 128 tanh x3 -> linear 1."""
-
-    def __init__(self, obs_dim: int, nvec: list[int], hidden: tuple[int, ...]):
-        super().__init__()
-        self.nvec = list(nvec)
-        self.width = max(self.nvec)
-        self.policy = _mlp([obs_dim, *hidden], len(self.nvec) * self.width, 0.01)
-        self.value = _mlp([obs_dim, *hidden], 1, 1.0)
-        # padding of dimensions with fewer choices than the widest one is never allowed
-        pad = torch.zeros(len(self.nvec), self.width, dtype=torch.bool)
-        for i, n in enumerate(self.nvec):
-            pad[i, :n] = True
-        self.register_buffer("valid", pad)
-
-    def dist(self, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Masked log-probabilities (B, dims, width)."""
-        logits = self.policy(obs).view(-1, len(self.nvec), self.width)
-        return torch.log_softmax(logits.masked_fill(~(mask & self.valid), -1e9), dim=-1)
-
-    def evaluate(self, obs, mask, action):
-        """log pi(a|s) summed over dimensions, entropy summed likewise, V(s)."""
-        logp_all = self.dist(obs, mask)
-        logp = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1).sum(-1)
-        entropy = -(logp_all.exp() * logp_all).sum(-1).sum(-1)
-        return logp, entropy, self.value(obs).squeeze(-1)
-
-
-class _PooledRobots(nn.Module):
-    """Shared over robots: embed [global, robot k] with one tanh layer, pool the embeddings
-    (mean and max over robots), then an MLP, per robot (`per_robot_out`: on [embedding k,
-    mean, max], (B, K, out)) or for the fleet (on [global, mean, max], (B, out))."""
-
-    def __init__(self, n_global: int, n_robot: int, hidden: tuple[int, ...], out: int,
-                 out_gain: float, per_robot_out: bool):
-        super().__init__()
-        self.n_global, self.n_robot, self.per_robot_out = n_global, n_robot, per_robot_out
-        self.embed = _init(nn.Linear(n_global + n_robot, hidden[0]), np.sqrt(2))
-        width = 3 * hidden[0] if per_robot_out else n_global + 2 * hidden[0]
-        self.head = _mlp([width, *hidden[1:]], out, out_gain)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        g = obs[:, :self.n_global]
-        robots = obs[:, self.n_global:].reshape(len(obs), -1, self.n_robot)
-        k = robots.shape[1]
-        e = torch.tanh(self.embed(torch.cat([g.unsqueeze(1).expand(-1, k, -1), robots], -1)))
-        mean, top = e.mean(1), e.amax(1)
-        if self.per_robot_out:
-            fleet = torch.cat([mean, top], -1).unsqueeze(1).expand(-1, k, -1)
-            return self.head(torch.cat([e, fleet], -1))
-        return self.head(torch.cat([g, mean, top], -1))
-
-
-class PerRobotActorCritic(nn.Module):
-    """The "per_robot" network: policy and value are separate (as in Table I), each a
-    _PooledRobots; the same interface as ActorCritic, with K read from the observation."""
-
-    def __init__(self, n_global: int, n_robot: int, choices: int, hidden: tuple[int, ...]):
-        super().__init__()
-        self.n_global, self.n_robot, self.width = n_global, n_robot, choices
-        self.policy = _PooledRobots(n_global, n_robot, hidden, choices, 0.01, True)
-        self.value = _PooledRobots(n_global, n_robot, hidden, 1, 1.0, False)
-        # every robot has all choices; (1, width) broadcasts over any K
-        self.register_buffer("valid", torch.ones(1, choices, dtype=torch.bool))
-
-    def dist(self, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        logits = self.policy(obs)
-        return torch.log_softmax(logits.masked_fill(~(mask & self.valid), -1e9), dim=-1)
-
-    evaluate = ActorCritic.evaluate   # the same sums over robots, on this dist and value
+    def optimizer_steps_per_update(self, n_envs: int) -> int:
+        """Adam steps per update. The defaults with 8 environments: 2048 samples, 103
+        minibatches x 4 epochs = 412; the WMS node (N = 1): 13 x 4 = 52."""
+        return self.update_epochs * self.minibatches_per_epoch(n_envs)
 
 
 @dataclass
 class Rollout:
+    """One list entry per step, each over the N environments."""
+
     obs: list = field(default_factory=list)
+    """normalised observations (N, D)"""
     mask: list = field(default_factory=list)
     action: list = field(default_factory=list)
     logp: list = field(default_factory=list)
     value: list = field(default_factory=list)
     reward: list = field(default_factory=list)
+    """raw rewards (N,), float64: update() scales them"""
+    return_std: list = field(default_factory=list)
+    """running std of the discounted return after the step (1.0 without norm_reward)"""
+    final_value: list = field(default_factory=list)
+    """V(final observation) where the step hit a time limit, else 0 (N,)"""
+    time_limit: list = field(default_factory=list)
+    """where the step hit a time limit and final_value counts (N,), bool"""
     done: list = field(default_factory=list)
 
     def __len__(self) -> int:
@@ -263,17 +153,12 @@ class PPO:
         self.obs_dim, self.nvec = obs_dim, list(nvec)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(c.seed)
-            if c.network == "per_robot":
-                self.net = _per_robot_net(obs_dim, self.nvec, c)
-            else:
-                self.net = ActorCritic(obs_dim, self.nvec, c.hidden)
+            self.net = NETWORKS[c.network].build(obs_dim, self.nvec, hidden=c.hidden,
+                                                 robot_features=c.robot_features)
         # fused: one kernel for all parameters, a third faster on CPU for these small nets
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=c.learning_rate, eps=1e-5,
                                           fused=True)
-        if c.network == "per_robot":
-            self.obs_rms = BlockNormalizer(self.net.n_global, self.net.n_robot)
-        else:
-            self.obs_rms = RunningMeanStd((obs_dim,))
+        self.obs_rms = self.net.make_normalizer()
         self.return_rms = RunningMeanStd(())
         self.returns: np.ndarray | None = None   # running discounted return per environment
         self.sample_gen = torch.Generator().manual_seed(c.seed + 1)
@@ -288,35 +173,20 @@ class PPO:
     @property
     def architecture_id(self) -> str:
         """What two agents must share to average their weights. per_robot: not K."""
-        hidden = "x".join(map(str, self.config.hidden))
-        if self.config.network == "per_robot":
-            return (f"ppo-per-robot-v1:global={self.net.n_global}:robot={self.net.n_robot}:"
-                    f"choices={self.net.width}:h={hidden}")
-        return f"ppo-mlp-v1:obs={self.obs_dim}:nvec={','.join(map(str, self.nvec))}:h={hidden}"
+        return self.net.architecture_id
 
     def fits(self, obs_dim: int, dims: int) -> bool:
         """Whether this agent acts on observations of obs_dim values with `dims` action
         dimensions (robots): mlp only on its own, per_robot on any K."""
-        if self.config.network == "per_robot":
-            return obs_dim == self.net.n_global + self.net.n_robot * dims
-        return obs_dim == self.obs_dim and dims == len(self.nvec)
+        return self.net.fits(obs_dim, dims)
 
     def full_mask(self, n: int, dims: int | None = None) -> np.ndarray:
         """Everything allowed, (n, dims, width); dims: per_robot's K (default len(nvec))."""
-        valid = self.net.valid.numpy()
-        if self.config.network == "per_robot":
-            valid = np.repeat(valid, len(self.nvec) if dims is None else dims, axis=0)
-        return np.repeat(valid[None], n, axis=0)
+        return self.net.full_mask(n, len(self.nvec) if dims is None else dims)
 
     def _obs(self, obs: np.ndarray, learn: bool) -> torch.Tensor:
         obs = np.asarray(obs, np.float32)
-        if self.config.network == "per_robot":
-            g, f = self.net.n_global, self.net.n_robot
-            if obs.ndim != 2 or obs.shape[1] < g + f or (obs.shape[1] - g) % f:
-                raise ValueError(f"observation shape {obs.shape}: expected (N, {g} + {f} K) "
-                                 "for K >= 1 robots")
-        elif obs.ndim != 2 or obs.shape[1] != self.obs_dim:
-            raise ValueError(f"observation shape {obs.shape}: expected (N, {self.obs_dim})")
+        self.net.check_observation(obs.shape)
         if self.config.norm_obs:
             if learn:
                 self.obs_rms.update(obs)
@@ -328,11 +198,11 @@ class PPO:
             deterministic: bool = False) -> np.ndarray:
         """Actions (N, dims) for observations (N, D); with learn, the step is kept for update()."""
         x = self._obs(obs, learn)
-        dims = self._dims(x)
+        dims = self.net.dims(x.shape[1])
         m = torch.as_tensor(np.asarray(self.full_mask(len(x), dims) if mask is None else mask,
                                        bool))
         want = (len(x), dims, self.net.width)
-        if self.config.network == "per_robot" and tuple(m.shape) != want:
+        if tuple(m.shape) != want:
             raise ValueError(f"mask shape {tuple(m.shape)}: expected {want}")
         logp_all = self.net.dist(x, m)
         if deterministic:
@@ -345,38 +215,38 @@ class PPO:
             self._pending = (x, m, action, logp, self.net.value(x).squeeze(-1))
         return action.numpy()
 
-    def _dims(self, x: torch.Tensor) -> int:
-        """Action dimensions of observations x: per_robot's K, else len(nvec)."""
-        if self.config.network == "per_robot":
-            return (x.shape[1] - self.net.n_global) // self.net.n_robot
-        return len(self.nvec)
-
     def record(self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
                final_obs: np.ndarray | None = None) -> None:
-        """The outcome of the last act(). At a truncation (time limit) the value of the final
-        observation is bootstrapped into the reward, as if the episode went on."""
+        """The outcome of the last act(), kept for update(): the raw reward, the running
+        std of the discounted return and, at a truncation (time limit) with final_obs
+        given, the value of the final observation."""
         x, m, action, logp, value = self._pending
         self._pending = None
         truncated = np.asarray(truncated, bool) & ~np.asarray(terminated, bool)
         ended = np.asarray(terminated, bool) | truncated
-        reward = np.asarray(reward, np.float64)
+        reward = np.array(reward, np.float64)   # a copy: the caller may reuse its array
+        return_std = 1.0
         if self.config.norm_reward:
             if self.returns is None:
                 self.returns = np.zeros(len(reward))
             self.returns = self.returns * self.config.gamma + reward
             self.return_rms.update(self.returns)
             self.returns[ended] = 0.0
-            reward = reward / np.sqrt(self.return_rms.var + 1e-8)
-        reward = torch.as_tensor(reward.astype(np.float32))
-        if truncated.any() and final_obs is not None:
+            return_std = np.sqrt(self.return_rms.var + 1e-8)
+        # V(final obs) now, while the observation statistics are this step's
+        time_limit = torch.as_tensor(truncated if final_obs is not None
+                                     else np.zeros(len(reward), bool))
+        final_value = torch.zeros(len(reward))
+        if time_limit.any():
             with torch.no_grad():
                 fin = self._obs(np.asarray(final_obs)[truncated], learn=False)
-                bootstrap = self.config.gamma * self.net.value(fin).squeeze(-1)
-                reward[torch.as_tensor(truncated)] += bootstrap
+                final_value[time_limit] = self.net.value(fin).squeeze(-1)
         done = torch.as_tensor(ended, dtype=torch.float32)
         r = self.rollout
         for lst, v in ((r.obs, x), (r.mask, m), (r.action, action), (r.logp, logp),
-                       (r.value, value), (r.reward, reward), (r.done, done)):
+                       (r.value, value), (r.reward, reward), (r.return_std, return_std),
+                       (r.final_value, final_value), (r.time_limit, time_limit),
+                       (r.done, done)):
             lst.append(v)
         self.steps += len(reward)
 
@@ -392,9 +262,15 @@ class PPO:
             frac = 1.0 - self.updates / self.total_updates
             self.optimizer.param_groups[0]["lr"] = frac * c.learning_rate
         obs, mask, action = torch.stack(r.obs), torch.stack(r.mask), torch.stack(r.action)
-        logp, value = torch.stack(r.logp), torch.stack(r.value)
-        reward, done = torch.stack(r.reward), torch.stack(r.done)
+        logp, value, done = torch.stack(r.logp), torch.stack(r.value), torch.stack(r.done)
         steps = len(r)
+        # reward scaling (norm_reward): each step's rewards over the running std of the
+        # discounted return at that step
+        reward = np.stack(r.reward) / np.asarray(r.return_std)[:, None]
+        reward = torch.as_tensor(reward.astype(np.float32))
+        # time-limit bootstrap: a truncated episode would have gone on, worth gamma V(final)
+        reward = torch.where(torch.stack(r.time_limit),
+                             reward + c.gamma * torch.stack(r.final_value), reward)
         # GAE (Alg. 1 line 6)
         with torch.no_grad():
             next_value = self.net.value(self._obs(next_obs, learn=False)).squeeze(-1)
@@ -489,14 +365,3 @@ class PPO:
         agent = cls(d["obs_dim"], d["nvec"], PPOConfig(**d["config"]))
         agent.load_state_dict(d)
         return agent
-
-
-def _per_robot_net(obs_dim: int, nvec: list[int], c: PPOConfig) -> PerRobotActorCritic:
-    k, f = len(nvec), c.robot_features
-    if len(set(nvec)) != 1:
-        raise ValueError(f"nvec {nvec}: the per_robot network needs one choice count for "
-                         "every robot (its weights are shared)")
-    if obs_dim - f * k < 0:
-        raise ValueError(f"observation of {obs_dim} values: too few for {k} robots of "
-                         f"{f} features (ppo.robot_features) for the per_robot network")
-    return PerRobotActorCritic(obs_dim - f * k, f, nvec[0], c.hidden)

@@ -30,8 +30,9 @@ from fed_server.aggregation import RULES
 from fed_server.rounds import FedConfig
 from sim_warehouse.config import ConfigError, load_preset
 from wms_scheduler.federated import FederatedTrainer
+from wms_scheduler.networks import NETWORKS
 from wms_scheduler.observation import OBSERVATIONS
-from wms_scheduler.ppo import NETWORKS, PPOConfig
+from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
 from wms_scheduler.trainer import WarehouseLearner, train_seed
 from wms_tools.cli import COMMANDS
@@ -75,7 +76,7 @@ def parser() -> argparse.ArgumentParser:
             continue
         flag = "--" + name.replace("_", "-")
         if name == "network":
-            p.add_argument(flag, choices=NETWORKS, default=f.default,
+            p.add_argument(flag, choices=list(NETWORKS), default=f.default,
                            help=f"PPO: mlp (Table I, one fleet size) or per_robot (weights "
                                 f"shared over robots, any fleet size; needs --observation "
                                 f"per_robot) (default {f.default})")
