@@ -1,20 +1,24 @@
 """The WMS side of the federation: build and sign a local update, check a global model.
 
-    client = FedClient(m, Architecture.of_agent(agent), key=load_key(...),
+    client = FedClient(m, Architecture.of(arrays, architecture_id), key=load_key(...),
                        server_key=load_public_key("keys/fed_server.pub"))
     # /fed/round: if m in announcement.selected, train Omega local epochs, then
-    update = client.make_update(agent, announcement.round, sample_count)   # publish
+    update = client.make_update(arrays, announcement.round, sample_count)   # publish
     # /fed/global_weights:
     if client.accept_global(msg) is None:
-        load_weights(agent, msg.arrays())
+        ...  # load msg.arrays() into the model
 
-Only the policy and value parameters travel; the observation normaliser and the optimizer
-moments stay with the agent.
+``arrays`` are the named tensors the model shares (for the PPO agent,
+:mod:`wms_scheduler.agent_weights`); when to send and which global to wait for is
+:mod:`fed_server.client_rounds`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from fed_server.signing import SigningKey, VerifyKey
 from fed_server.validation import (
@@ -24,26 +28,19 @@ from fed_server.validation import (
     check_model,
     default_max_bytes,
 )
-from fed_server.weights import (
-    SERVER_SENDER,
-    Architecture,
-    ModelWeights,
-    agent_weights,
-    warehouse_sender,
-)
+from fed_server.weights import SERVER_SENDER, Architecture, ModelWeights, warehouse_sender
 
 
-def make_update(agent, warehouse_id: int, round: int, sample_count: int,
-                key: SigningKey | None) -> ModelWeights:
-    """The agent's policy and value weights as warehouse ``warehouse_id``'s update for
-    ``round``, digested and, with a key, signed. ValueError when the key is another's."""
+def make_update(arrays: Mapping[str, np.ndarray], architecture_id: str, warehouse_id: int,
+                round: int, sample_count: int, key: SigningKey | None) -> ModelWeights:
+    """Named arrays as warehouse ``warehouse_id``'s update for ``round``, digested and,
+    with a key, signed. ValueError when the key is another's."""
     sender = warehouse_sender(warehouse_id)
     if key is not None and key.name != sender:
         raise ValueError(f"key {key.name!r} cannot sign for {sender} (the server would refuse "
                          "it: key_mismatch)")
-    msg = ModelWeights.from_arrays(agent_weights(agent), sender=sender, round=round,
-                                   sample_count=sample_count,
-                                   architecture_id=agent.architecture_id)
+    msg = ModelWeights.from_arrays(arrays, sender=sender, round=round,
+                                   sample_count=sample_count, architecture_id=architecture_id)
     return msg.signed(key) if key is not None else msg
 
 
@@ -90,11 +87,10 @@ class FedClient:
     """version of the last global model accepted"""
     rejected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REJECTION_CODES, 0))
 
-    def selected(self, selected: tuple[int, ...] | list[int]) -> bool:
-        return self.warehouse_id in selected
-
-    def make_update(self, agent, round: int, sample_count: int) -> ModelWeights:
-        return make_update(agent, self.warehouse_id, round, sample_count, self.key)
+    def make_update(self, arrays: Mapping[str, np.ndarray], round: int,
+                    sample_count: int) -> ModelWeights:
+        return make_update(arrays, self.architecture.id, self.warehouse_id, round,
+                           sample_count, self.key)
 
     def accept_global(self, msg: ModelWeights) -> Rejection | None:
         """check_global against the held version (a repeat of it is stale); None: accepted

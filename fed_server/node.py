@@ -10,46 +10,41 @@ it (at most ACK_WAIT_S), so a WMS holds the new model before it hears of the nex
 announcement, update and round.
 
 The initial model (version 0) is a fresh ``PPO(observation_size(observation, n_robots),
-[3] * n_robots, PPOConfig(seed=init_seed))``, so every WMS starts from the same weights.
-With `checkpoint` set the server resumes from it (same round, same selection, the global
-it held) and saves it at every round boundary; `rounds` > 0 exits 0 after that many
-rounds. `keys_dir` holds `fed_server.key` and `allowed_keys` (`./wms keys`); empty runs
-unsigned (digest checks only).
+[3] * n_robots, PPOConfig(seed=init_seed, network=network))``, so every WMS starts from the
+same weights (``wms_scheduler.federated.server_initial_model``: the agent decides what
+travels; the core sees named arrays only). With `checkpoint` set the server resumes from it
+(same round, same selection, the global it held) and saves it at every round boundary;
+`rounds` > 0 exits 0 after that many rounds. `keys_dir` holds `fed_server.key` and
+`allowed_keys` (`./wms keys`); empty runs unsigned (digest checks only).
 """
 
 from __future__ import annotations
 
-import array
 import json
 import sys
 import time
 from collections import Counter
-from pathlib import Path
 
 import rclpy
-from rcl_interfaces.msg import SetParametersResult
+import torch
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
 from wms_msgs.msg import FedRound, ModelWeights
 
-from fed_server.rounds import FedConfig, FedServerCore, RoundResult
-from fed_server.signing import ALLOW_LIST_FILE, KeyFileError, load_allow_list, load_key
+from fed_server.rounds import FedServerCore, RoundResult
+from fed_server.server_params import FED_PARAMS, SERVER_PARAMS, ServerParams
 from fed_server.validation import default_max_bytes
-from fed_server.weights import SERVER_SENDER, Architecture, agent_weights, warehouse_sender
+from fed_server.weights import warehouse_sender
 from ros_adapters import qos
 from ros_adapters.convert_fed import msg_to_weights, round_to_msg, weights_to_msg
 from ros_adapters.node_main import run_node
 from ros_adapters.once_logger import OnceLogger
-from ros_adapters.params import declare
-from sim_warehouse.config import ConfigError, typed_param
-from sim_warehouse.kinds import N_ACTIONS
-from wms_scheduler.observation import observation_size
+from ros_adapters.params import declare, validate_on_set
+from wms_scheduler.federated import INITIAL_MODEL_PARAMS, server_initial_model
 
-FED_DEFAULTS = {f"fed.{k}": f.default for k, f in FedConfig.__dataclass_fields__.items()}
-NODE_DEFAULTS = {"warehouses": [1, 2, 3], "rounds": 0, "checkpoint": "", "keys_dir": "",
-                 "n_robots": 10, "observation": "paper", "network": "mlp", "init_seed": 0}
+NODE_DEFAULTS = {**FED_PARAMS, **SERVER_PARAMS, **INITIAL_MODEL_PARAMS}
 TICK_S = 0.05
 ACK_WAIT_S = 1.0
 """longest wait for the global's readers to acknowledge it before the next announcement
@@ -60,72 +55,23 @@ EXIT_GRACE_S = 5.0
 
 def make_core(p: dict) -> FedServerCore:
     """The core from the node's parameters (flat names); ConfigError naming a bad value."""
-    p = {k: typed_param(p, k, d) for k, d in {**FED_DEFAULTS, **NODE_DEFAULTS}.items()
-         if not isinstance(d, list)} | {"warehouses": p["warehouses"]}
-    ids = p["warehouses"]
-    if not isinstance(ids, list | tuple | array.array) or len(ids) == 0:
-        raise ConfigError(f"warehouses: {ids!r}: expected a non-empty list of warehouse ids")
-    ids = list(ids)
-    if not all(isinstance(m, int) and not isinstance(m, bool) and 0 <= m < 2**16 for m in ids):
-        raise ConfigError(f"warehouses: {ids!r}: expected ids in [0, 65535] (FedRound uint16)")
-    for key in ("rounds", "n_robots", "init_seed"):
-        if p[key] < (1 if key == "n_robots" else 0):
-            raise ConfigError(f"{key}: {p[key]!r}: out of range")
-    try:
-        config = FedConfig(**{k[len("fed."):]: p[k] for k in FED_DEFAULTS})
-    except ValueError as e:  # aggregation.check_rule names the field without "fed."
-        raise ConfigError(str(e) if str(e).startswith("fed.") else f"fed.{e}") from None
-    allow_list = server_key = None
-    if p["keys_dir"]:
-        keys = Path(p["keys_dir"])
-        try:
-            server_key = load_key(keys / f"{SERVER_SENDER}.key", SERVER_SENDER)
-            allow_list = load_allow_list(keys / ALLOW_LIST_FILE)
-        except KeyFileError as e:
-            raise ConfigError(f"keys_dir: {e}") from None
-    try:
-        obs_dim = observation_size(p["observation"], p["n_robots"])
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-    # torch takes seconds to import: only once the cheap checks have passed
-    import torch
-
-    from wms_scheduler.ppo import PPO, PPOConfig
-
+    server = ServerParams.from_params(p)
     torch.set_num_threads(1)  # only builds the initial model; the cores are shared
-    try:  # the WMS agents' network: "mlp" (Table I) or "per_robot" (any fleet size)
-        ppo = PPOConfig(seed=p["init_seed"], network=p["network"])
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-    agent = PPO(obs_dim, [N_ACTIONS] * p["n_robots"], ppo)
-    try:
-        core = FedServerCore(ids, Architecture.of_agent(agent), config,
-                             initial_weights=agent_weights(agent), allow_list=allow_list,
-                             server_key=server_key)
-    except ValueError as e:
-        raise ConfigError(str(e) if str(e).startswith("fed.") else f"warehouses: {e}") from None
-    if p["checkpoint"] and Path(p["checkpoint"]).exists():
-        try:
-            core.load(p["checkpoint"])
-        except ValueError as e:
-            raise ConfigError(f"checkpoint: {e}") from None
-    elif p["checkpoint"]:
-        try:  # now rather than failing at the end of round 0
-            Path(p["checkpoint"]).parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise ConfigError(f"checkpoint: {p['checkpoint']!r}: {e.strerror}") from None
-    return core
+    architecture, initial_weights = server_initial_model(p)
+    return server.core(architecture, initial_weights)
 
 
 class FedServer(Node):
     def __init__(self):
         super().__init__("fed_server")
-        self.opts = declare(self, {**FED_DEFAULTS, **NODE_DEFAULTS})
+        self.opts = declare(self, NODE_DEFAULTS)
         self.core = make_core(self.opts)
         self.max_bytes = self.core.config.max_bytes or default_max_bytes(self.core.architecture)
         self.refused_unread = 0  # oversized before conversion: the core never saw them
         self.log = OnceLogger(self.get_logger())
-        self.add_on_set_parameters_callback(self.on_set_parameters)
+        # none changes at run time: a round's rules are fixed when it is announced, and a
+        # checkpoint must match its server's warehouses, seed and model
+        validate_on_set(self)
         self.round_pub = self.create_publisher(FedRound, "/fed/round", qos.LATCHED)
         self.global_pub = self.create_publisher(ModelWeights, "/fed/global_weights", qos.LATCHED)
         self.status_pub = self.create_publisher(String, "/fed/status", qos.LATCHED)
@@ -136,12 +82,6 @@ class FedServer(Node):
         self.log_start()
         self.publish_global()
         self.create_timer(TICK_S, self.tick)
-
-    def on_set_parameters(self, params) -> SetParametersResult:
-        # a round's rules are fixed when it is announced, and a checkpoint must match its
-        # server's warehouses, seed and model
-        names = ", ".join(p.name for p in params)
-        return SetParametersResult(successful=False, reason=f"{names}: read at start-up only")
 
     def log_start(self) -> None:
         c, log = self.core, self.get_logger()
@@ -189,16 +129,17 @@ class FedServer(Node):
                              f"{rejection.round} refused: {rejection}")
         self.publish_status()
 
-    def end_round(self, r: RoundResult) -> None:
-        if r.global_weights is not None:
+    def end_round(self, result: RoundResult) -> None:
+        if result.global_weights is not None:
             self.publish_global()
         if self.opts["checkpoint"]:
             self.core.save(self.opts["checkpoint"])
-        codes = dict(Counter(x.code for x in r.rejections))
+        codes = dict(Counter(x.code for x in result.rejections))
         self.get_logger().info(
-            f"round {r.round}: selected {list(r.selected)}, accepted {list(r.accepted)}, "
-            f"stragglers {list(r.stragglers)}, rejections {codes}; global version "
-            f"{self.core.global_weights.round}{' (kept)' if r.kept else ''}")
+            f"round {result.round}: selected {list(result.selected)}, "
+            f"accepted {list(result.accepted)}, stragglers {list(result.stragglers)}, "
+            f"rejections {codes}; global version "
+            f"{self.core.global_weights.round}{' (kept)' if result.kept else ''}")
         self.publish_status()
         self.wait_acks_until = time.monotonic() + ACK_WAIT_S
 

@@ -1,12 +1,11 @@
-"""One ``wms_msgs/ModelWeights`` message as plain data, its digest, and the PPO agent's weights.
+"""One ``wms_msgs/ModelWeights`` message as plain data, its digest, and the senders' names.
 
 :class:`ModelWeights` has the message's fields (header aside) with ``data`` as a flat numpy
 float32 array; a node copies fields one to one. :class:`Architecture` is what two models
 must share to be averaged: the architecture id and the tensor names and shapes, in order.
 
-Only the policy and value networks' parameters travel (paper Alg. 2: theta and phi). The
-agent's mask buffer ``valid``, its observation normaliser and its optimizer moments stay
-local (DESIGN section 2).
+The federation sees only named arrays and an architecture id: which of its tensors travel
+is the agent's choice (:mod:`wms_scheduler.agent_weights`).
 
 Digest (``ModelWeights.compute_digest``): sha256, hex, over the concatenation of
 
@@ -32,7 +31,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
-if TYPE_CHECKING:  # torch is heavy and only the agent conversion needs it
+if TYPE_CHECKING:  # a type only: reading weights needs no cryptography
     from fed_server.signing import SigningKey
 
 DIGEST_DOMAIN = b"fed_wms.ModelWeights.v1\n"
@@ -86,11 +85,6 @@ class Architecture:
         """The architecture of named arrays, in the mapping's order."""
         return cls(architecture_id, tuple(TensorSpec(k, tuple(int(d) for d in np.shape(v)))
                                           for k, v in arrays.items()))
-
-    @classmethod
-    def of_agent(cls, agent) -> Architecture:
-        """The architecture of a ``wms_scheduler.ppo.PPO`` agent's policy and value nets."""
-        return cls.of(agent_weights(agent), agent.architecture_id)
 
     @property
     def size(self) -> int:
@@ -203,40 +197,3 @@ def _str(s: str) -> bytes:
     b = s.encode("utf-8", "surrogatepass")
     return struct.pack("<I", len(b)) + b
 
-
-# The PPO agent ----------------------------------------------------------------------
-def agent_weights(agent) -> dict[str, np.ndarray]:
-    """The policy and value parameters of a ``wms_scheduler.ppo.PPO`` agent as float32
-    arrays (copies), named ``policy.<i>.weight`` etc., in the networks' order."""
-    net = agent.net
-    named = [*net.policy.named_parameters(prefix="policy"),
-             *net.value.named_parameters(prefix="value")]
-    return {name: p.detach().cpu().numpy().astype(np.float32, copy=True) for name, p in named}
-
-
-def load_weights(agent, weights: Mapping[str, np.ndarray]) -> None:
-    """Copy named arrays into the agent's policy and value parameters, in place.
-
-    In place keeps the parameter objects, so the agent's optimizer goes on with its own
-    moments (DESIGN: they stay local). WeightsError, before anything is copied, when the
-    names or shapes differ or a value is not finite.
-    """
-    import torch
-
-    net = agent.net
-    params = dict([*net.policy.named_parameters(prefix="policy"),
-                   *net.value.named_parameters(prefix="value")])
-    missing, extra = sorted(set(params) - set(weights)), sorted(set(weights) - set(params))
-    if missing or extra:
-        raise WeightsError(f"weights do not fit the agent: missing {missing}, unexpected {extra}")
-    arrays = {}
-    for name, p in params.items():
-        a = np.asarray(weights[name], dtype=np.float32)
-        if a.shape != tuple(p.shape):
-            raise WeightsError(f"tensor {name!r}: shape {a.shape}, agent has {tuple(p.shape)}")
-        if not np.isfinite(a).all():
-            raise WeightsError(f"tensor {name!r}: not finite")
-        arrays[name] = a
-    with torch.no_grad():
-        for name, p in params.items():
-            p.copy_(torch.from_numpy(arrays[name]).to(p.dtype))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,12 @@ import torch
 from fed_server.client import FedClient
 from fed_server.rounds import FedConfig, FedServerCore
 from fed_server.signing import AllowList, SigningKey
-from fed_server.weights import Architecture, WeightsError, agent_weights, load_weights
+from fed_server.weights import WeightsError
+from sim_warehouse.config import ConfigError
+from sim_warehouse.kinds import N_ACTIONS
+from wms_scheduler.agent_weights import agent_architecture, agent_weights, load_weights
+from wms_scheduler.federated import server_initial_model
+from wms_scheduler.observation import observation_size
 from wms_scheduler.ppo import PPO, PPOConfig
 
 OBS, NVEC = 5, [3, 3]
@@ -28,7 +35,7 @@ def test_only_policy_and_value_parameters_travel():
     for k, p in a.net.named_parameters():
         np.testing.assert_array_equal(w[k], p.detach().numpy())
     assert all(v.dtype == np.float32 for v in w.values())
-    arch = Architecture.of_agent(a)
+    arch = agent_architecture(a)
     assert arch.id == a.architecture_id and arch.size == sum(p.numel() for p in a.net.parameters())
 
 
@@ -71,7 +78,7 @@ def test_a_federated_round_between_agents_gives_every_agent_the_average():
     agents = {m: agent(m) for m in (1, 2, 3)}
     keys = {m: SigningKey.generate(f"warehouse_{m}") for m in agents}
     server_key = SigningKey.generate("fed_server")
-    arch = Architecture.of_agent(agents[1])
+    arch = agent_architecture(agents[1])
     core = FedServerCore(agents, arch, FedConfig(m_bar=3), initial_weights=agent_weights(agents[1]),
                          allow_list=AllowList([k.public for k in keys.values()]),
                          server_key=server_key)
@@ -80,7 +87,8 @@ def test_a_federated_round_between_agents_gives_every_agent_the_average():
             for k in agent_weights(agents[1])}
     ann = core.start_round(0.0)
     for m in ann.selected:
-        assert core.receive(clients[m].make_update(agents[m], ann.round, 256), 1.0) is None
+        update = clients[m].make_update(agent_weights(agents[m]), ann.round, 256)
+        assert core.receive(update, 1.0) is None
     res = core.finish_round(1.0)
     for m, a in agents.items():
         assert clients[m].accept_global(res.global_weights) is None
@@ -93,3 +101,24 @@ def test_a_federated_round_between_agents_gives_every_agent_the_average():
     x = torch.as_tensor(np.random.default_rng(0).standard_normal((4, OBS)), dtype=torch.float32)
     outs = [a.net.value(x) for a in agents.values()]
     assert all(torch.equal(outs[0], o) for o in outs)
+
+
+def test_the_servers_version_0_is_a_fresh_agent_of_the_wms_architecture():
+    arch, init = server_initial_model({"n_robots": 2, "observation": "paper", "init_seed": 5})
+    wms = PPO(observation_size("paper", 2), [N_ACTIONS] * 2, PPOConfig(seed=5))
+    assert arch == agent_architecture(wms)
+    want = agent_weights(wms)
+    assert list(init) == list(want)
+    assert all(np.array_equal(init[k], want[k]) for k in want)
+
+
+@pytest.mark.parametrize("params, message", [
+    ({"n_robots": 0}, "n_robots: 0: out of range"),
+    ({"init_seed": -1}, "init_seed: -1: out of range"),
+    ({"observation": "x"}, "observation: 'x'"),
+    ({"network": "cnn"}, "ppo.network: 'cnn'"),
+    ({"n_robots": 2.5}, "n_robots: 2.5: expected int"),
+])
+def test_bad_initial_model_params_name_the_parameter(params, message):
+    with pytest.raises(ConfigError, match=f"^{re.escape(message)}"):
+        server_initial_model(params)

@@ -7,15 +7,18 @@ small named-array dict with an architecture of our own.
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
 
 from fed_server.aggregation import RULES, aggregate
 from fed_server.rounds import FedConfig, FedServerCore
-from fed_server.signing import AllowList, SigningKey
+from fed_server.server_params import ServerParams
+from fed_server.signing import ALLOW_LIST_FILE, AllowList, SigningKey, save_allow_list, save_key
 from fed_server.validation import REJECTION_CODES
 from fed_server.weights import Architecture, ModelWeights, WeightsError, warehouse_sender
+from sim_warehouse.config import ConfigError
 
 ARCH_ID = "test-mlp:obs=3"
 SHAPES = {"policy.0.weight": (2, 3), "policy.0.bias": (2,), "value.0.weight": (1, 3)}
@@ -473,3 +476,58 @@ def test_model_weights_round_trip_and_bad_fields():
 def test_bad_warehouse_ids_are_refused(ids):
     with pytest.raises(ValueError, match="warehouse ids"):
         FedServerCore(ids, ARCH, FedConfig(m_bar=1))
+
+
+# The server node's parameters (fed_server.server_params): no ROS needed --------------------
+def test_server_params_default_to_the_papers_three_warehouses_unsigned():
+    p = ServerParams.from_params({})
+    assert p.warehouses == (1, 2, 3) and p.config == FedConfig() and p.rounds == 0
+    assert p.server_key is None and p.allow_list is None and p.checkpoint == ""
+    core = p.core(ARCH, model(0.0))
+    assert core.warehouses == (1, 2, 3) and core.global_weights.round == 0
+
+
+def test_server_params_parse_flat_names_and_load_the_keys(tmp_path):
+    save_key(SERVER_KEY, tmp_path)
+    save_allow_list(ALLOW, tmp_path / ALLOW_LIST_FILE)
+    p = ServerParams.from_params({"warehouses": [4, 2], "fed.m_bar": 1, "fed.deadline_s": 5,
+                                  "rounds": 3, "keys_dir": str(tmp_path)})
+    assert p.warehouses == (4, 2) and p.rounds == 3
+    assert p.config == FedConfig(m_bar=1, deadline_s=5.0)
+    assert p.server_key.key_id == SERVER_KEY.key_id and set(p.allow_list) == set(ALLOW)
+
+
+@pytest.mark.parametrize("params, message", [
+    ({"fed.m_bar": 0}, "fed.m_bar: 0: out of range"),
+    ({"fed.aggregation": "max"}, "fed.aggregation 'max'"),
+    ({"fed.trim": 0.7}, "fed.trim 0.7"),
+    ({"fed.deadline_s": "soon"}, "fed.deadline_s: 'soon': expected float"),
+    ({"rounds": -1}, "rounds: -1: out of range"),
+    ({"warehouses": [1, 70000]}, "warehouses: [1, 70000]: expected ids in [0, 65535]"),
+    ({"warehouses": [1, True]}, "warehouses: [1, True]"),
+    ({"warehouses": 3}, "warehouses: 3: expected a non-empty list"),
+    ({"warehouses": []}, "warehouses: []: expected a non-empty list"),
+    ({"keys_dir": "/nonexistent"}, "keys_dir: /nonexistent/fed_server.key"),
+])
+def test_bad_server_params_name_the_parameter(params, message):
+    with pytest.raises(ConfigError, match=f"^{re.escape(message)}"):
+        ServerParams.from_params(params)
+
+
+@pytest.mark.parametrize("params, message", [
+    ({"fed.m_bar": 4}, "fed.m_bar: 4 > 3 warehouses"),
+    ({"warehouses": [1, 1]}, "warehouses: warehouse ids [1, 1]"),
+])
+def test_what_needs_the_whole_setup_is_refused_when_the_core_is_built(params, message):
+    p = ServerParams.from_params(params)
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        p.core(ARCH, model(0.0))
+
+
+def test_a_checkpoint_path_gets_its_directory_and_a_bad_file_is_refused(tmp_path):
+    path = tmp_path / "new" / "fed.npz"
+    ServerParams.from_params({"checkpoint": str(path)}).core(ARCH, model(0.0))
+    assert path.parent.is_dir() and not path.exists()
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match=f"checkpoint: {re.escape(str(path))}"):
+        ServerParams.from_params({"checkpoint": str(path)}).core(ARCH, model(0.0))

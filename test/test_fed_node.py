@@ -11,19 +11,28 @@ import time
 import numpy as np
 import pytest
 import torch
-from graph_util import graph_env, node_command, probe_node, spin_until, start, stop
+from graph_util import (
+    graph_env,
+    node_command,
+    probe_node,
+    set_parameter,
+    spin_until,
+    start,
+    stop,
+)
 
 from fed_server.aggregation import aggregate
-from fed_server.client import check_global, make_update
+from fed_server.client import check_global
 from fed_server.rounds import FedConfig, FedServerCore, RoundAnnouncement
 from fed_server.signing import load_key, load_public_key
-from fed_server.weights import Architecture, ModelWeights, agent_weights
+from fed_server.weights import ModelWeights
 from ros_adapters import qos
 from ros_adapters.convert_fed import msg_to_round, msg_to_weights, round_to_msg, weights_to_msg
 from sim_warehouse.kinds import N_ACTIONS
+from wms_scheduler.agent_weights import agent_architecture, agent_update, agent_weights
 from wms_scheduler.observation import observation_size
 from wms_scheduler.ppo import PPO, PPOConfig
-from wms_tools.cmd_keys import create as create_keys
+from wms_tools.cli.keys import create as create_keys
 
 N_ROBOTS, OBSERVATION, INIT_SEED = 2, "paper", 5
 
@@ -118,7 +127,7 @@ class FedProbe:
 def test_conversion_round_trips_keep_every_field_and_the_digest(tmp_path):
     create_keys(tmp_path, ["warehouse_3"], force=False)
     key = load_key(tmp_path / "warehouse_3.key")
-    w = make_update(agent(1), 3, round=7, sample_count=12345, key=key)
+    w = agent_update(agent(1), 3, round=7, sample_count=12345, key=key)
     back = msg_to_weights(weights_to_msg(w, 1.5e9), max_bytes=4 * w.data.size)
     for f in dataclasses.fields(ModelWeights):
         if f.name != "data":
@@ -153,7 +162,7 @@ def test_server_publishes_the_common_init_then_the_exact_mean_signed(tmp_path):
             assert ann.selected == (1, 2) and ann.aggregation == "mean"
             assert ann.deadline > time.time() + 30  # the default 60 s, on the wall clock
             init = fed.global_version(0)
-            arch = Architecture.of_agent(agent(0))
+            arch = agent_architecture(agent(0))
             assert check_global(init, arch, server_pub) is None  # signed by the server
             # the server builds it on one torch thread; orthogonal init (a QR) differs in
             # the last bits between thread counts, so the WMSs must load version 0
@@ -163,8 +172,8 @@ def test_server_publishes_the_common_init_then_the_exact_mean_signed(tmp_path):
                 assert_weights_equal(init, agent_weights(agent(INIT_SEED)))
             finally:
                 torch.set_num_threads(threads)
-            u1 = make_update(agent(11), 1, 0, 100, load_key(keys / "warehouse_1.key"))
-            u2 = make_update(agent(12), 2, 0, 300, load_key(keys / "warehouse_2.key"))
+            u1 = agent_update(agent(11), 1, 0, 100, load_key(keys / "warehouse_1.key"))
+            u2 = agent_update(agent(12), 2, 0, 300, load_key(keys / "warehouse_2.key"))
             fed.send(u1, u2)
             g = fed.global_version(1)
             assert proc.wait(20) == 0, "rounds:=1 ends the server after round 0"
@@ -189,7 +198,7 @@ def test_bad_updates_are_refused_counted_and_leave_the_global_alone(tmp_path):
     create_keys(tmp_path / "other", ["warehouse_1"], False)  # not on the allow-list
     k1, k2, k3 = (load_key(keys / f"warehouse_{m}.key") for m in (1, 2, 3))
     a1, a2 = agent(11), agent(12)
-    arch = Architecture.of_agent(a1)
+    arch = agent_architecture(a1)
     # a seed whose round 0 selects 1 and 2 of [1, 2, 3], so warehouse 3 is not selected
     seed = next(s for s in range(100) if FedServerCore(
         [1, 2, 3], arch, FedConfig(m_bar=2, seed=s)).selection(0) == (1, 2))
@@ -204,17 +213,17 @@ def test_bad_updates_are_refused_counted_and_leave_the_global_alone(tmp_path):
     nan[0, 0] = np.nan
     bad = {
         "oversized": signed(k1, **{"extra": np.zeros(arch.size // 2 + 20000, np.float32)}),
-        "unsigned": make_update(a1, 1, 0, 1, key=None),
-        "unknown_key": make_update(a1, 1, 0, 1, load_key(tmp_path / "other" / "warehouse_1.key")),
+        "unsigned": agent_update(a1, 1, 0, 1, key=None),
+        "unknown_key": agent_update(a1, 1, 0, 1, load_key(tmp_path / "other" / "warehouse_1.key")),
         "key_mismatch": signed(k2),
-        "digest": dataclasses.replace(make_update(a1, 1, 0, 1, k1), sample_count=2),
-        "future_round": make_update(a1, 1, 5, 1, k1),
-        "not_selected": make_update(a1, 3, 0, 1, k3),
+        "digest": dataclasses.replace(agent_update(a1, 1, 0, 1, k1), sample_count=2),
+        "future_round": agent_update(a1, 1, 5, 1, k1),
+        "not_selected": agent_update(a1, 3, 0, 1, k3),
         "architecture": signed(k1, arch_id="ppo-mlp-v1:other"),
         "tensors": signed(k1, **{"value.0.bias": w["value.0.bias"][:-1]}),
         "non_finite": signed(k1, **{"policy.0.weight": nan}),
     }
-    u1, u2 = make_update(a1, 1, 0, 10, k1), make_update(a2, 2, 0, 10, k2)
+    u1, u2 = agent_update(a1, 1, 0, 10, k1), agent_update(a2, 2, 0, 10, k2)
     env = graph_env()
     with probe_node(env) as (node, executor):
         fed = FedProbe(node, executor)
@@ -254,13 +263,13 @@ def test_deadline_drops_a_straggler_and_its_next_answer_readmits_it(tmp_path):
                      tmp_path / "server.log")
         try:
             ann = fed.round(0)
-            u1 = make_update(a1, 1, 0, 5, key=None)  # keys_dir empty: unsigned mode
+            u1 = agent_update(a1, 1, 0, 5, key=None)  # keys_dir empty: unsigned mode
             fed.send(u1)
             g1 = fed.global_version(1)
             closed_at = time.time()
             after_round0 = fed.status_where(lambda s: s["round"] == 1, "status after round 0")
             fed.round(1)
-            v1, v2 = make_update(a1, 1, 1, 5, None), make_update(a2, 2, 1, 5, None)
+            v1, v2 = agent_update(a1, 1, 1, 5, None), agent_update(a2, 2, 1, 5, None)
             fed.send(v1, v2)
             g2 = fed.global_version(2)
             fed.until(lambda: fed.last["round"] >= 2, what="status after round 1")
@@ -289,10 +298,10 @@ def test_sigkilled_server_resumes_at_the_same_round_from_its_checkpoint(tmp_path
         proc = start(cmd, env, tmp_path / "server.log")
         try:
             fed.round(0)
-            fed.send(make_update(a1, 1, 0, 5, None), make_update(a2, 2, 0, 5, None))
+            fed.send(agent_update(a1, 1, 0, 5, None), agent_update(a2, 2, 0, 5, None))
             g1 = fed.global_version(1)
             first = fed.round(1)
-            fed.send(make_update(a1, 1, 1, 5, None))  # accepted, then lost with the server
+            fed.send(agent_update(a1, 1, 1, 5, None))  # accepted, then lost with the server
             fed.until(lambda: fed.last["answered"] == [1], what="update taken")
             proc.kill()
             assert proc.wait(10) == -9
@@ -302,7 +311,7 @@ def test_sigkilled_server_resumes_at_the_same_round_from_its_checkpoint(tmp_path
             again = fed.round(1, after=seen_rounds)
             fed.until(lambda: len(fed.globals) > seen_globals, what="global after restart")
             resent = fed.globals[seen_globals]
-            v1, v2 = make_update(a1, 1, 1, 5, None), make_update(a2, 2, 1, 5, None)
+            v1, v2 = agent_update(a1, 1, 1, 5, None), agent_update(a2, 2, 1, 5, None)
             # the dead server's reader stays matched until its lease ends, so send until
             # the new server has the update rather than waiting for every reader's ack
             fed.resend_until(v1, lambda: fed.last["answered"] == [1] or fed.last["round"] > 1,
@@ -333,6 +342,19 @@ def test_bad_parameter_exits_2_with_one_line(params, key):
     assert p.returncode == 2, p.stderr
     lines = [line for line in p.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("fed_server: ") and key in lines[0], p.stderr
+
+
+def test_a_parameter_change_at_run_time_is_refused_with_a_reason(tmp_path):
+    env = graph_env()
+    with probe_node(env) as (node, executor):
+        proc = start(server(warehouses=[1], fed__m_bar=1), env, tmp_path / "server.log")
+        try:
+            result = set_parameter(node, executor, "/fed_server", "fed.deadline_s", 5.0)
+            assert proc.poll() is None
+        finally:
+            stop(proc)
+    assert not result.successful
+    assert result.reason.startswith("fed.deadline_s: read at start-up only")
 
 
 def test_bad_checkpoint_exits_2(tmp_path):

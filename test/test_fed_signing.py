@@ -24,7 +24,7 @@ from fed_server.signing import (
     save_key,
 )
 from fed_server.weights import Architecture, ModelWeights
-from wms_tools import cmd_keys
+from wms_tools.cli import keys as cmd_keys
 
 ARCH = Architecture("test:v1", (("w", (2, 2)), ("b", (2,))))
 SERVER = SigningKey.generate("fed_server")
@@ -165,11 +165,8 @@ def test_fed_client_keeps_the_newest_version():
 
 
 def test_make_update_refuses_another_warehouses_key():
-    class Agent:  # what make_update reads of a PPO agent
-        architecture_id = ARCH.id
-
     with pytest.raises(ValueError, match="key 'warehouse_2' cannot sign for warehouse_1"):
-        make_update(Agent(), 1, 0, 10, SigningKey.generate("warehouse_2"))
+        make_update({}, ARCH.id, 1, 0, 10, SigningKey.generate("warehouse_2"))
 
 
 # ./wms keys ---------------------------------------------------------------------------------

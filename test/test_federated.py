@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from fed_server.rounds import FedConfig
-from fed_server.weights import agent_weights
 from sim_warehouse.config import load_preset
+from wms_scheduler.agent_weights import agent_weights
 from wms_scheduler.federated import FederatedTrainer
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.trainer import WarehouseLearner
@@ -24,19 +24,12 @@ def _learners(seed: int = 0):
             for c in load_preset("paper")]
 
 
-def test_a_round_averages_the_selected_updates_and_only_they_load_it():
+def test_a_round_averages_the_selected_updates_and_only_they_load_it(capture_updates):
     trainer = FederatedTrainer(_learners(), FedConfig(m_bar=2, local_epochs=2), init_seed=0)
     start = [agent_weights(ln.agent) for ln in trainer.learners.values()]
     for a, b in zip(start[0].values(), start[2].values()):
         np.testing.assert_array_equal(a, b)      # the common initial model
-    sent = {}
-    receive = trainer.core.receive
-
-    def capture(update, now):
-        sent[update.sender] = update.arrays()
-        return receive(update, now)
-
-    trainer.core.receive = capture
+    sent = capture_updates(trainer)
     result = trainer.round()
     assert len(result.selected) == 2 and result.accepted == result.selected
     glob = result.global_weights.arrays()

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from fed_server.rounds import FedConfig
-from fed_server.weights import Architecture, agent_weights, load_weights
 from sim_warehouse.config import Layout, WarehouseConfig, load_preset
 from sim_warehouse.kinds import IDLE, RETRIEVAL, STORAGE
 from sim_warehouse.view import action_mask
+from wms_scheduler.agent_weights import agent_architecture, agent_weights, load_weights
 from wms_scheduler.env import WarehouseVecEnv
 from wms_scheduler.federated import FederatedTrainer
 from wms_scheduler.observation import (
@@ -26,7 +26,7 @@ from wms_scheduler.observation import (
 from wms_scheduler.policies import random_policy
 from wms_scheduler.ppo import PPO, PPOConfig
 from wms_scheduler.trainer import WarehouseLearner, load_agent
-from wms_tools import cmd_train
+from wms_tools.cli import train as cmd_train
 
 torch.set_num_threads(1)
 MIXED = load_preset("mixed_fleets")
@@ -47,12 +47,12 @@ def _busy_env(cfg: WarehouseConfig, n: int, seed: int, slots: int = 30) -> Wareh
 
 
 def test_the_mixed_preset_has_three_fleet_sizes_at_moderate_load():
-    from wms_scheduler.evaluation import load_rho
+    from wms_scheduler.evaluation import rho_of
 
     assert [c.n_robots for c in MIXED] == [6, 10, 14]
     assert all(len(set(c.fleet)) == 3 for c in MIXED)          # mixed types
     for c in MIXED:
-        assert 0.5 <= load_rho(c) <= 0.7, c.name
+        assert 0.5 <= rho_of(c) <= 0.7, c.name
 
 
 def test_the_observation_is_global_values_then_one_block_per_robot():
@@ -76,9 +76,9 @@ def test_the_observation_is_global_values_then_one_block_per_robot():
         for robot in range(k):
             rows = np.flatnonzero(free[:, robot] & has)
             engine = copy.deepcopy(env.engine)   # a branch off the same state
-            kinds = np.full((16, k), IDLE, np.int8)
-            kinds[rows, robot] = kind
-            engine.step(kinds)
+            actions = np.full((16, k), IDLE, np.int8)
+            actions[rows, robot] = kind
+            engine.step(actions)
             expected = engine.service_s[rows, robot]
             np.testing.assert_allclose(blocks[rows, robot, col] * 100.0, expected, rtol=1e-5)
             checked += len(rows)
@@ -97,7 +97,7 @@ def test_one_agent_acts_on_any_fleet_size_and_its_weights_load_across_fleets():
     for cfg in MIXED:
         env = WarehouseVecEnv([cfg] * 3, 0, "per_robot")
         agents[cfg.n_robots] = PPO(env.obs_dim, env.nvec, SMALL)
-    archs = {Architecture.of_agent(a) for a in agents.values()}
+    archs = {agent_architecture(a) for a in agents.values()}
     assert len(archs) == 1   # same id, tensor names and shapes: FedAvg takes them
     # the agent made for 6 robots acts on every fleet
     six = agents[6]
@@ -174,17 +174,10 @@ def _learners(ppo: PPOConfig, seed: int = 0) -> list[WarehouseLearner]:
                                     "per_robot") for c in MIXED]
 
 
-def test_warehouses_of_6_10_and_14_robots_federate():
+def test_warehouses_of_6_10_and_14_robots_federate(capture_updates):
     trainer = FederatedTrainer(_learners(SMALL), FedConfig(m_bar=2, local_epochs=1, seed=1),
                                init_seed=0)
-    sent = {}
-    receive = trainer.core.receive
-
-    def capture(update, now):
-        sent[update.sender] = update.arrays()
-        return receive(update, now)
-
-    trainer.core.receive = capture
+    sent = capture_updates(trainer)
     for _ in range(2):
         sent.clear()
         result = trainer.round()
@@ -225,8 +218,8 @@ def _wasted(cfg: WarehouseConfig, act, slots: int = 100, seed: int = 7) -> float
     wasted = chances = 0
     for _ in range(slots):
         free, waiting = env.view.robots.free.sum(1), env.view.queue_len.sum(1)
-        kinds = act(obs, mask, env.view)
-        obs, mask, _, _, _, info = env.step(kinds)
+        actions = act(obs, mask, env.view)
+        obs, mask, _, _, _, info = env.step(actions)
         wasted += np.minimum(free - info["dispatched"].sum(1), info["queue"]).sum()
         chances += np.minimum(free, waiting).sum()
     return wasted / chances

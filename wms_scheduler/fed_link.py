@@ -1,15 +1,16 @@
 """The WMS node's side of the federation (paper Alg. 2) over ROS topics.
 
-The round, as the in-process FederatedTrainer runs it: after every Omega local PPO
-updates the WMS meets a barrier. Selected in the latest announced round n, it sends its
-weights on /fed/local_weights and waits for the global model of round n (version n + 1)
-and loads it; not selected, it waits for the announcement of round n + 1. The barrier
-is inside the report callback, before the slot's action, so a lockstep sim waits with
-it (give the sim a lockstep_timeout_s longer than a round). The federation callbacks run
-in their own callback group on a multi-threaded executor, so they arrive while the
-report callback waits. Before its first decision the WMS loads the latest global model
-(version 0 is the server's common initialisation; a WMS that restarts or joins late
-gets the newest one from the transient-local topic).
+The round, as the in-process FederatedTrainer runs it (both follow
+fed_server.client_rounds): after every Omega local PPO updates the WMS meets a barrier.
+Selected in the latest announced round n, it sends its weights on /fed/local_weights and
+waits for the global model of round n (version n + 1) and loads it; not selected, it waits
+for the announcement of round n + 1. The barrier is inside the report callback, before the
+slot's action, so a lockstep sim waits with it (give the sim a lockstep_timeout_s longer
+than a round). The federation callbacks run in their own callback group on a
+multi-threaded executor, so they arrive while the report callback waits. Before its first
+decision the WMS loads the latest global model (version 0 is the server's common
+initialisation; a WMS that restarts or joins late gets the newest one from the
+transient-local topic).
 """
 
 from __future__ import annotations
@@ -23,12 +24,13 @@ from wms_msgs.msg import FedRound
 from wms_msgs.msg import ModelWeights as ModelWeightsMsg
 
 from fed_server.client import FedClient
-from fed_server.rounds import RoundAnnouncement
+from fed_server.client_rounds import ClientRounds
 from fed_server.signing import KeyFileError, load_key, load_public_key
 from fed_server.validation import default_max_bytes
-from fed_server.weights import Architecture, ModelWeights, load_weights
+from fed_server.weights import ModelWeights
 from ros_adapters import convert_fed, qos
 from sim_warehouse.config import ConfigError
+from wms_scheduler.agent_weights import agent_architecture, agent_weights, load_weights
 
 FED_DEFAULTS = {"fed.enabled": False, "fed.keys_dir": "", "fed.wait_timeout_s": 120.0}
 
@@ -37,7 +39,7 @@ class FedLink:
     def __init__(self, node, agent, warehouse_id: int, opts: dict):
         self.node, self.agent, self.m = node, agent, warehouse_id
         self.timeout_s = float(opts["fed.wait_timeout_s"])
-        arch = Architecture.of_agent(agent)
+        arch = agent_architecture(agent)
         key = server_key = None
         if opts["fed.keys_dir"]:
             keys = Path(opts["fed.keys_dir"])
@@ -51,12 +53,10 @@ class FedLink:
                                       "models are checked by digest only")
         self.client = FedClient(warehouse_id, arch, key, server_key)
         self.max_bytes = default_max_bytes(arch)
-        self.cond = threading.Condition()
-        self.announcement: RoundAnnouncement | None = None
+        self.cond = threading.Condition()  # guards rounds and latest
+        self.rounds = ClientRounds(warehouse_id)
         self.latest: ModelWeights | None = None      # the newest accepted global model
         self.loaded_version: int | None = None
-        self.sent: ModelWeights | None = None        # resent if its round is re-announced
-        self.updates_since_sync = 0
         self.steps_at_sync = agent.steps
         group = MutuallyExclusiveCallbackGroup()
         self.pub = node.create_publisher(ModelWeightsMsg, "/fed/local_weights", qos.FED_UPDATES)
@@ -69,9 +69,9 @@ class FedLink:
     def on_round(self, msg: FedRound) -> None:
         ann = convert_fed.msg_to_round(msg)
         with self.cond:
-            self.announcement = ann
-            if self.sent is not None and self.sent.round == ann.round and self.m in ann.selected:
-                self.publish(self.sent)   # the server restarted inside the round
+            resend = self.rounds.announce(ann)
+            if resend is not None:
+                self.publish(resend)   # the server restarted inside the round
             self.cond.notify_all()
 
     def on_global(self, msg: ModelWeightsMsg) -> None:
@@ -110,30 +110,27 @@ class FedLink:
 
     def after_update(self) -> None:
         """Called after each local PPO update; meets the barrier after Omega of them."""
-        if self.announcement is None and not self.wait_for(
-                "round announcement", lambda: self.announcement is not None):
+        if not self.wait_for("round announcement",
+                             lambda: self.rounds.announcement is not None):
             return
-        ann = self.announcement
-        self.updates_since_sync += 1
-        if self.updates_since_sync < ann.local_epochs:
+        with self.cond:
+            sync = self.rounds.epoch_done()
+        if sync is None:
             return
-        self.updates_since_sync = 0
-        n, selected = ann.round, self.m in ann.selected
-        if selected:
+        if sync.selected:
             samples = self.agent.steps - self.steps_at_sync
-            update = self.client.make_update(self.agent, n, samples)
+            update = self.client.make_update(agent_weights(self.agent), sync.round, samples)
             with self.cond:
-                self.sent = update
-                self.publish(update)
-            if self.wait_for(f"global model of round {n}",
-                             lambda: self.latest is not None and self.latest.round >= n + 1):
+                self.publish(self.rounds.send(update))
+            if self.wait_for(f"global model of round {sync.round}",
+                             lambda: self.latest is not None and sync.takes(self.latest.round)):
                 self.load_latest()
-        self.wait_for(f"announcement of round {n + 1}",
-                      lambda: self.announcement.round >= n + 1)
+        self.wait_for(f"announcement of round {sync.next_round}",
+                      lambda: self.rounds.announced(sync.next_round))
         self.steps_at_sync = self.agent.steps
-        done = f"sent {samples} samples, holds version {self.loaded_version}" if selected \
+        done = f"sent {samples} samples, holds version {self.loaded_version}" if sync.selected \
             else "not selected, trains on"
-        self.node.get_logger().info(f"round {n}: {done}")
+        self.node.get_logger().info(f"round {sync.round}: {done}")
 
     def publish(self, update: ModelWeights) -> None:
         self.pub.publish(convert_fed.weights_to_msg(update, time.time()))

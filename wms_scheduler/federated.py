@@ -6,7 +6,8 @@ The same round as over ROS (fed_server/node.py and the WMS node in learn mode):
   and every warehouse starts from it (FedAvg needs a common initialisation);
   round n: the server selects M-bar warehouses (fed_server.rounds: seeded by the round);
   every warehouse trains Omega local epochs, one epoch being one PPO update of its own
-  rollout; each selected one sends its policy and value weights (fed_server.client),
+  rollout (fed_server.client_rounds counts them, as the WMS node does); each selected one
+  sends its policy and value weights (wms_scheduler.agent_weights),
   the server aggregates them (eq 18 or the configured rule) and the selected warehouses
   load the global model and train on. Observation normalisers, reward scales and
   optimizer moments stay local (DESIGN section 2).
@@ -21,35 +22,66 @@ over ROS every update is signed.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from pathlib import Path
 
-from fed_server.client import make_update
-from fed_server.rounds import FedConfig, FedServerCore, RoundResult
-from fed_server.weights import Architecture, agent_weights, load_weights
+import numpy as np
 
-from .ppo import PPO
+from fed_server.client_rounds import ClientRounds
+from fed_server.rounds import FedConfig, FedServerCore, RoundResult
+from fed_server.weights import Architecture
+from sim_warehouse.config import ConfigError, typed_param
+from sim_warehouse.kinds import N_ACTIONS
+
+from .agent_weights import agent_architecture, agent_update, agent_weights, load_weights
+from .observation import observation_size
+from .ppo import PPO, PPOConfig
 from .trainer import WarehouseLearner
 
 
-def initial_weights(template: PPO, init_seed: int) -> dict:
+def initial_weights(template: PPO, init_seed: int) -> dict[str, np.ndarray]:
     """The initial global model: the weights of a fresh agent of the template's
-    architecture seeded with init_seed (what the fed_server node builds too)."""
+    architecture seeded with init_seed (FedAvg needs a common initialisation)."""
     config = dataclasses.replace(template.config, seed=init_seed)
     return agent_weights(PPO(template.obs_dim, template.nvec, config))
+
+
+INITIAL_MODEL_PARAMS = {"n_robots": 10, "observation": "paper", "network": "mlp",
+                        "init_seed": 0}
+"""the fed_server node's parameters of the initial model, with their defaults"""
+
+
+def server_initial_model(params: Mapping) -> tuple[Architecture, dict[str, np.ndarray]]:
+    """The fed_server node's version 0 from its flat parameters (INITIAL_MODEL_PARAMS):
+    the architecture and :func:`initial_weights` of the agent a WMS of ``n_robots`` robots
+    builds for ``observation`` and ``network`` (the other PPOConfig fields at their
+    defaults). ConfigError naming a bad value."""
+    p = {k: typed_param(params, k, d) for k, d in INITIAL_MODEL_PARAMS.items()}
+    for key, low in (("n_robots", 1), ("init_seed", 0)):
+        if p[key] < low:
+            raise ConfigError(f"{key}: {p[key]!r}: out of range")
+    try:  # the WMS agents' network: "mlp" (Table I) or "per_robot" (any fleet size)
+        obs_dim = observation_size(p["observation"], p["n_robots"])
+        config = PPOConfig(network=p["network"])
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    template = PPO(obs_dim, [N_ACTIONS] * p["n_robots"], config)
+    return agent_architecture(template), initial_weights(template, p["init_seed"])
 
 
 class FederatedTrainer:
     def __init__(self, learners: list[WarehouseLearner], config: FedConfig, init_seed: int):
         self.learners = {ln.config.warehouse_id: ln for ln in learners}
-        arch = Architecture.of_agent(learners[0].agent)
+        arch = agent_architecture(learners[0].agent)
         for ln in learners:
-            if Architecture.of_agent(ln.agent) != arch:
+            if agent_architecture(ln.agent) != arch:
                 raise ValueError(f"{ln.config.name}: agent {ln.agent.architecture_id} differs "
                                  f"from {arch.id}: warehouses federate only with one "
                                  "architecture (same network, observation and hidden sizes; "
                                  "the mlp network also the same fleet size)")
         init = initial_weights(learners[0].agent, init_seed)
         self.core = FedServerCore(self.learners, arch, config, initial_weights=init)
+        self.rounds = {m: ClientRounds(m) for m in self.learners}
         for ln in learners:
             load_weights(ln.agent, init)
 
@@ -57,19 +89,24 @@ class FederatedTrainer:
         """One synchronous round: local epochs everywhere, aggregate, load."""
         ann = self.core.start_round(0.0)
         for m, ln in self.learners.items():
+            rounds = self.rounds[m]
+            rounds.announce(ann)  # nothing is lost in process: never a resend
             steps = ln.agent.steps
-            for _ in range(ann.local_epochs):
+            sync = None
+            while sync is None:  # Omega local epochs
                 ln.rollout_and_update()
-            if m in ann.selected:
-                update = make_update(ln.agent, m, ann.round, ln.agent.steps - steps, None)
-                rejection = self.core.receive(update, 0.0)
+                sync = rounds.epoch_done()
+            if sync.selected:
+                update = agent_update(ln.agent, m, sync.round, ln.agent.steps - steps, None)
+                rejection = self.core.receive(rounds.send(update), 0.0)
                 if rejection is not None:  # our own update: a bug, not untrusted input
                     raise RuntimeError(f"in-process update refused: {rejection}")
         result = self.core.finish_round(0.0)
         if result.global_weights is not None:
             arrays = result.global_weights.arrays()
-            for m in ann.selected:
-                load_weights(self.learners[m].agent, arrays)
+            for m, rounds in self.rounds.items():
+                if rounds.sync.takes(result.global_weights.round):
+                    load_weights(self.learners[m].agent, arrays)
         return result
 
     def save(self, out: Path) -> None:

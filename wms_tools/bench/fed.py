@@ -1,15 +1,17 @@
 """Federated rounds over ROS: round latency, bytes and server CPU per round.
 
-Used by ``./wms bench --only fed``. For each network (the paper's 3 warehouses, and 30)
-the real ``fed_server`` node runs as its own process (``./wms run fed_wms fed_server``,
-signed mode: keys made here with :mod:`fed_server.signing` in a temporary directory),
-and the bench process emulates the warehouses' WMSs: each has its own rclpy context
-(hence its own DDS participant, as a WMS process has), a publisher on
-``/fed/local_weights`` and subscriptions to ``/fed/round`` and ``/fed/global_weights``
-with the QoS of ``wms_scheduler.fed_link``, and a PPO agent of the paper's architecture
-(``PPO(observation_size("paper", 10), [3] * 10)``; three seeds, shared round-robin). No
-WMS trains: the rounds carry the agents' fixed weights, and the server's work depends on
-their size, not their values.
+Used by ``./wms bench --only fed``. For each network (:data:`NETWORKS`: the paper's 3
+warehouses and 30, every one selected in every round) the real ``fed_server`` node runs as
+its own process (``./wms run fed_wms fed_server``, signed mode: keys made here with
+:mod:`fed_server.signing` in a temporary directory), and the bench process emulates the
+warehouses' WMSs: each has its own rclpy context (hence its own DDS participant, as a WMS
+process has), a publisher on ``/fed/local_weights`` and subscriptions to ``/fed/round``
+and ``/fed/global_weights`` with the QoS of ``wms_scheduler.fed_link``, and a PPO agent of
+the paper's architecture (``PPO(observation_size("paper", 10), [3] * 10)``; three seeds,
+shared round-robin). No WMS trains: the rounds carry the agents' fixed weights, and the
+server's work depends on their size, not their values. Each client follows the rounds as a
+WMS does (``fed_server.client_rounds``: its Omega local epochs, training nothing, end on
+round r; selected, it sends; it waits for version r + 1).
 
 A round r, as the bench drives it:
 
@@ -18,7 +20,7 @@ A round r, as the bench drives it:
    (``fed_server.client.make_update``) and its message, outside the timing;
 3. after a random pause in [0, TICK_S) (below), it publishes them one after another, each
    from its client's own writer; ``t0`` = just before the last one is published;
-4. every client, selected or not (every WMS loads every global, ``fed_link.on_global``),
+4. every client, selected or not (every WMS checks every global, ``fed_link.on_global``),
    converts the global model it receives and checks it with
    ``fed_server.client.check_global`` (size, sender, digest, the server's Ed25519
    signature, version, architecture, finite values); ``t1`` = when the last client's
@@ -52,7 +54,10 @@ readers' acknowledgements of the global before the next announcement.
 
 Round 0 is a warm-up (discovery, first-use allocations) and not counted. Every measured
 round must aggregate all M-bar updates (the global's ``sample_count`` tells how many it
-averaged) and every client must accept every global, or the bench fails.
+averaged) and every client must accept every global, or the bench fails: the server's
+reader of ``/fed/local_weights`` keeps the last ``qos.FED_UPDATES.depth`` updates of all
+writers together, so a round's M-bar updates, arriving at once, must fit it
+(``NOTES["m_bar"]``).
 """
 
 from __future__ import annotations
@@ -73,8 +78,8 @@ from wms_tools.launch import workspace
 
 NETWORKS = ((3, 3), (30, 30))
 """(warehouses, M-bar): the paper's network with every warehouse selected (the server's
-default M-bar 3, as in ./wms demo), and one ten times larger selecting a third of them
-(not all: NOTES["m_bar"])"""
+default M-bar 3, as in ./wms demo), and one ten times larger, every warehouse selected too
+(all 30 updates of a round arrive at once: NOTES["m_bar"])"""
 N_ROBOTS, OBSERVATION, INIT_SEED = 10, "paper", 0
 AGENT_SEEDS = 3
 SAMPLES_PER_UPDATE = 256
@@ -125,20 +130,21 @@ class _Client:
         from wms_msgs.msg import FedRound
         from wms_msgs.msg import ModelWeights as ModelWeightsMsg
 
+        from fed_server.client import FedClient
+        from fed_server.client_rounds import ClientRounds
         from fed_server.validation import default_max_bytes
-        from fed_server.weights import Architecture
         from ros_adapters import qos
+        from wms_scheduler.agent_weights import agent_architecture
 
-        self.m, self.key, self.agent, self.server_key = m, key, agent, server_key
-        self.arch = Architecture.of_agent(agent)
-        self.max_bytes = default_max_bytes(self.arch)
-        self.cond = cond
-        self.announcements: dict = {}     # round -> RoundAnnouncement
+        self.m, self.agent = m, agent
+        self.client = FedClient(m, agent_architecture(agent), key, server_key)
+        self.max_bytes = default_max_bytes(self.client.architecture)
+        self.cond = cond                  # guards rounds and what has been received
+        self.rounds = ClientRounds(m)
         self.checked: dict[int, float] = {}  # global version -> perf_counter when accepted
         self.check_s: dict[int, float] = {}  # global version -> CPU s converting + checking
         self.messages: dict = {}          # global version -> the message (for its size)
         self.refused: list[str] = []
-        self.version: int | None = None
         self.ctx = Context()
         self.ctx.init(domain_id=domain_id)
         self.node = rclpy.create_node(f"bench_wms_{m}", context=self.ctx)
@@ -160,15 +166,24 @@ class _Client:
             self.executor.spin_once(timeout_sec=0.1)
 
     def on_round(self, msg) -> None:
-        from ros_adapters.convert_fed import msg_to_round
+        from ros_adapters.convert_fed import msg_to_round, weights_to_msg
 
         ann = msg_to_round(msg)
         with self.cond:
-            self.announcements[ann.round] = ann
+            resend = self.rounds.announce(ann)
+            if resend is not None:  # the server restarted inside the round (not in a bench)
+                self.pub.publish(weights_to_msg(resend, time.time()))
             self.cond.notify_all()
 
+    def end_local_epochs(self):
+        """The Omega local epochs of the announced round, training nothing: its Sync.
+        The caller holds the lock."""
+        sync = None
+        while sync is None:
+            sync = self.rounds.epoch_done()
+        return sync
+
     def on_global(self, msg) -> None:
-        from fed_server.client import check_global
         from ros_adapters.convert_fed import msg_to_weights
 
         # this thread's CPU time: the clients' threads share the process's cores and GIL,
@@ -179,25 +194,25 @@ class _Client:
         except ValueError as e:
             code = f"conversion: {e}"
         else:
-            floor = 0 if self.version is None else self.version + 1
-            rejection = check_global(weights, self.arch, self.server_key, min_round=floor)
+            rejection = self.client.accept_global(weights)  # check_global, newer versions only
             code = None if rejection is None else rejection.code
         done, cpu = time.perf_counter(), time.thread_time() - cpu
         with self.cond:
             if code is not None:
                 self.refused.append(code)
             else:
-                self.version = weights.round
                 self.checked[weights.round] = done
                 self.check_s[weights.round] = cpu
                 self.messages = {weights.round: msg}  # only the newest: they are 300 kB
             self.cond.notify_all()
 
     def update_message(self, round_: int):
-        from fed_server.client import make_update
         from ros_adapters.convert_fed import weights_to_msg
+        from wms_scheduler.agent_weights import agent_weights
 
-        u = make_update(self.agent, self.m, round_, SAMPLES_PER_UPDATE, self.key)
+        u = self.client.make_update(agent_weights(self.agent), round_, SAMPLES_PER_UPDATE)
+        with self.cond:
+            self.rounds.send(u)
         return weights_to_msg(u, time.time())
 
     def close(self) -> None:
@@ -279,10 +294,11 @@ NOTES = {
                "cores and GIL where real WMSs would check in parallel; their CPU time is "
                "client_check_cpu_s_per_round (all clients), in the latency, not in the "
                "server's CPU",
-    "m_bar": "the 30-warehouse network selects 10 per round: the server's reader of "
-             "/fed/local_weights keeps the last server_update_queue_depth (10) samples of "
-             "all writers together, so more updates arriving at once than it has taken are "
-             "lost (M-bar 30 loses about half; --fed-networks 30:30 shows it)",
+    "m_bar": "the 30-warehouse network selects all 30 per round: the server's reader of "
+             "/fed/local_weights keeps the last server_update_queue_depth samples of all "
+             "writers together, so more updates arriving at once than it has taken would be "
+             "lost silently (with a depth of 10, M-bar 30 lost about half); the bench fails "
+             "when a round averages fewer updates than it selected",
 }
 
 
@@ -293,7 +309,6 @@ def bench_network(n_warehouses: int, m_bar: int, rounds: int, domain_id: int, se
     from rclpy.serialization import serialize_message
 
     from fed_server.node import TICK_S
-    from fed_server.weights import Architecture
     from ros_adapters import qos
 
     pause = random.Random(seed)
@@ -333,9 +348,9 @@ def bench_network(n_warehouses: int, m_bar: int, rounds: int, domain_id: int, se
         log(f"fed, {n_warehouses} warehouses (M-bar {m_bar}): server pid {proc.pid}, "
             f"ROS_DOMAIN_ID={domain_id}")
         agents = _agents(warehouses)
-        arch = Architecture.of_agent(agents[1])
         clients = [_Client(m, keys[m], agents[m], server_key, domain_id, cond)
                    for m in warehouses]
+        arch = clients[0].client.architecture
         wait(lambda: all(0 in c.checked for c in clients), "initial global at every client")
         wait(lambda: all(c.pub.get_subscription_count() >= 1 for c in clients),
              "server subscribed to every client's updates")
@@ -344,14 +359,16 @@ def bench_network(n_warehouses: int, m_bar: int, rounds: int, domain_id: int, se
 
         per_round, marks = [], {}
         for r in range(warmup + rounds + 1):
-            t_ann = wait(lambda r=r: all(r in c.announcements for c in clients),
+            t_ann = wait(lambda r=r: all(c.rounds.announced(r) for c in clients),
                          f"announcement of round {r} at every client")
             if r >= warmup:  # the window: whole measured rounds
                 marks[r] = (t_ann, _cpu_s(proc.pid), _runtime_s(proc.pid))
             if r == warmup + rounds:
                 break
-            ann = clients[0].announcements[r]
-            selected = [c for c in clients if c.m in ann.selected]
+            with cond:
+                syncs = [c.end_local_epochs() for c in clients]
+            selected = [c for c, sync in zip(clients, syncs) if sync.selected]
+            version = syncs[0].global_version  # every client synced on round r: r + 1
             build = time.perf_counter()
             msgs = [c.update_message(r) for c in selected]
             update_bytes = [len(serialize_message(msg)) for msg in msgs]
@@ -363,10 +380,10 @@ def bench_network(n_warehouses: int, m_bar: int, rounds: int, domain_id: int, se
             t0 = time.perf_counter()
             selected[-1].pub.publish(msgs[-1])
             try:
-                wait(lambda v=r + 1: all(v in c.checked for c in clients),
-                     f"global version {r + 1} at every client")
+                wait(lambda v=version: all(v in c.checked for c in clients),
+                     f"global version {version} at every client")
             finally:
-                averaged = clients[0].messages.get(r + 1)
+                averaged = clients[0].messages.get(version)
                 if averaged is not None and averaged.sample_count != \
                         len(selected) * SAMPLES_PER_UPDATE:
                     # lost on the way: no rejection is logged, the round ends at its deadline
@@ -378,9 +395,9 @@ def bench_network(n_warehouses: int, m_bar: int, rounds: int, domain_id: int, se
                         f"{averaged.sample_count // SAMPLES_PER_UPDATE} of {len(selected)} "
                         f"updates{hint}; server log: {log_tail()!r}")
             with cond:
-                done = [c.checked[r + 1] for c in clients]
-                check_cpu = sum(c.check_s[r + 1] for c in clients)
-                g = clients[0].messages[r + 1]
+                done = [c.checked[version] for c in clients]
+                check_cpu = sum(c.check_s[version] for c in clients)
+                g = clients[0].messages[version]
             global_bytes = len(serialize_message(g))
             if r < warmup:
                 continue

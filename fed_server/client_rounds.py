@@ -1,0 +1,108 @@
+"""The WMS side of the rounds (paper Alg. 2) as a pure state machine: when to sync, whether
+to send, what to resend, which global model to wait for.
+
+One warehouse, as the WMS node (wms_scheduler/fed_link.py), the in-process trainer
+(wms_scheduler/federated.py) and the federation benchmark drive it:
+
+    rounds = ClientRounds(m)
+    resend = rounds.announce(ann)        # each /fed/round: an update to publish again, or None
+    sync = rounds.epoch_done()           # after each local epoch: None, or the round's end
+    if sync is not None and sync.selected:
+        publish(rounds.send(update))     # update.round == sync.round
+        # wait for a global model g with sync.takes(g.round), load it
+    # then wait until rounds.announced(sync.next_round), and train on
+
+Omega (the announcement's ``local_epochs``) local epochs after the last sync, the warehouse
+syncs on the newest announced round n. Selected, it sends one update for n and waits for
+the model aggregated from round n, version n + 1 (fed_server.rounds: versions); the version
+it held (n or older) is not that model. Not selected, it trains on with its own weights.
+When round n is announced again after its update was sent (the server restarted inside the
+round and lost the updates of it), the same update is sent again.
+
+No clock and no waiting here: the caller waits, on threads (ROS) or not at all (in process).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fed_server.rounds import RoundAnnouncement
+from fed_server.weights import ModelWeights
+
+
+@dataclass(frozen=True)
+class Sync:
+    """The end of a warehouse's local epochs in one round."""
+
+    round: int
+    """the round synced on: the newest announced when the Omega-th epoch ended"""
+    selected: bool
+    """whether that round selected the warehouse: it sends an update and loads the global"""
+
+    @property
+    def global_version(self) -> int:
+        """Version of the global model aggregated from this round."""
+        return self.round + 1
+
+    @property
+    def next_round(self) -> int:
+        return self.round + 1
+
+    def takes(self, version: int) -> bool:
+        """Whether a selected warehouse loads a global of ``version`` as this round's
+        result: the one aggregated from it or a newer one, never the one held before."""
+        return self.selected and version >= self.global_version
+
+
+class ClientRounds:
+    """One warehouse's position in the rounds: the newest announcement, the local epochs
+    since the last sync, the last sync and the last update sent."""
+
+    def __init__(self, warehouse_id: int):
+        self.warehouse_id = warehouse_id
+        self.announcement: RoundAnnouncement | None = None
+        """the newest announcement received"""
+        self.epochs = 0
+        """local epochs since the last sync"""
+        self.sync: Sync | None = None
+        """the last sync"""
+        self.sent: ModelWeights | None = None
+        """the last update sent (sent again if its round is announced again)"""
+
+    def announce(self, ann: RoundAnnouncement) -> ModelWeights | None:
+        """Take an announcement; the update to send again when it re-announces the round
+        of the last update sent and selects this warehouse, else None."""
+        self.announcement = ann
+        if (self.sent is not None and self.sent.round == ann.round
+                and self.warehouse_id in ann.selected):
+            return self.sent
+        return None
+
+    def announced(self, round: int) -> bool:
+        """Whether round ``round`` or a later one has been announced."""
+        return self.announcement is not None and self.announcement.round >= round
+
+    def epoch_done(self) -> Sync | None:
+        """Count one local epoch; the Sync when it is the Omega-th since the last sync
+        (Omega from the newest announcement), else None. ValueError before any
+        announcement (the caller waits for one first)."""
+        ann = self.announcement
+        if ann is None:
+            raise ValueError("no round announced yet: wait for an announcement first")
+        self.epochs += 1
+        if self.epochs < ann.local_epochs:
+            return None
+        self.epochs = 0
+        self.sync = Sync(ann.round, self.warehouse_id in ann.selected)
+        return self.sync
+
+    def send(self, update: ModelWeights) -> ModelWeights:
+        """Record ``update`` as sent for the last sync and return it. ValueError when that
+        sync did not select this warehouse or is of another round."""
+        sync = self.sync
+        if sync is None or not sync.selected:
+            raise ValueError(f"warehouse {self.warehouse_id}: not selected, sends nothing")
+        if update.round != sync.round:
+            raise ValueError(f"update for round {update.round}, synced on round {sync.round}")
+        self.sent = update
+        return update
