@@ -96,6 +96,9 @@ class WarehouseConfig:
     """"route": service time from the robot's actual route (M/G/K); "exponential":
     exponential with the same mean, for checks against M/M/K theory"""
     seed: int = 0
+    """this warehouse's seed over ROS: the sim_warehouse node seeds its engine with it, and
+    the WMS node's policy with it unless policy_seed >= 0. BatchEngine ignores it: every
+    in-process run (runner, trainer, evaluation) passes the engine a seed of its own"""
 
     # Derived values -------------------------------------------------------------
     @property

@@ -117,14 +117,14 @@ class BatchEngine:
                           self.last_arrivals, self.last_dispatched)
 
     # One slot ---------------------------------------------------------------------
-    def step(self, kinds: np.ndarray) -> StepResult:
+    def step(self, actions: np.ndarray) -> StepResult:
         """Apply one decision (N, K) of IDLE/STORAGE/RETRIEVAL and advance one slot."""
-        kinds = np.asarray(kinds)
-        if kinds.shape != (self.n, self.k):
-            raise ValueError(f"action shape {kinds.shape}, expected {(self.n, self.k)}")
+        actions = np.asarray(actions)
+        if actions.shape != (self.n, self.k):
+            raise ValueError(f"action shape {actions.shape}, expected {(self.n, self.k)}")
         now = self.now_s
         # 1. decision
-        d = self.queues.dispatch(kinds, ~self.busy)
+        d = self.queues.dispatch(actions, ~self.busy)
         queue_after = self.queues.length.copy()
         # 2. service times from the routes
         go = d.kind != IDLE

@@ -36,6 +36,17 @@ class Dispatch(NamedTuple):
         return np.stack([(self.kind == STORAGE).sum(1), (self.kind == RETRIEVAL).sum(1)], axis=1)
 
 
+class QueueHeads(NamedTuple):
+    """The first `depth` waiting tasks of every queue; arrays are (N, 2, depth), queue 0
+    storage and 1 retrieval. Entries past a queue's length are invalid: zero, arrival_s inf."""
+
+    task_id: np.ndarray
+    row: np.ndarray
+    col: np.ndarray
+    arrival_s: np.ndarray
+    valid: np.ndarray         # bool: a waiting task at this depth
+
+
 class TaskQueues:
     """Ring buffers of waiting tasks, shape (N, 2 kinds, capacity); grows when full."""
 
@@ -96,25 +107,25 @@ class TaskQueues:
         self.arrival_s[env, q, slot] = arrival_s
         self.tail += counts
 
-    def peek(self, depth: int):
-        """The first `depth` waiting tasks of every queue: (task_id, row, col, arrival_s, valid),
-        each (N, 2, depth); invalid entries are zero (arrival_s inf)."""
+    def peek(self, depth: int) -> QueueHeads:
+        """The first `depth` waiting tasks of every queue, each array (N, 2, depth)."""
         pos = self.head[..., None] + np.arange(depth)
         valid = pos < self.tail[..., None]
         idx = pos % self.capacity
         take = lambda a: np.take_along_axis(a, idx, axis=2)  # noqa: E731
         arrival = np.where(valid, take(self.arrival_s), np.inf)
-        return (np.where(valid, take(self.task_id), 0), np.where(valid, take(self.row), 0),
-                np.where(valid, take(self.col), 0), arrival, valid)
+        return QueueHeads(np.where(valid, take(self.task_id), 0),
+                          np.where(valid, take(self.row), 0),
+                          np.where(valid, take(self.col), 0), arrival, valid)
 
-    def dispatch(self, kinds: np.ndarray, free: np.ndarray) -> Dispatch:
+    def dispatch(self, actions: np.ndarray, free: np.ndarray) -> Dispatch:
         """Give each free robot asking for a kind the next task of that kind (FCFS).
 
-        kinds: (N, K) IDLE/STORAGE/RETRIEVAL requests; free: (N, K) bool.
+        actions: (N, K) IDLE/STORAGE/RETRIEVAL requests; free: (N, K) bool.
         """
-        kinds = np.asarray(kinds)
-        asked = (kinds != IDLE)
-        want = np.where(free, kinds, IDLE)
+        actions = np.asarray(actions)
+        asked = (actions != IDLE)
+        want = np.where(free, actions, IDLE)
         rank = np.zeros(want.shape, np.int64)  # 0-based rank among robots asking the same kind
         granted = np.zeros(want.shape, bool)
         length = self.length

@@ -119,12 +119,12 @@ class SimWorld:
 
     def check(self, slot: int,
               assignments: list[Assignment]) -> tuple[np.ndarray, list[Refusal]]:
-        """The kinds (1, K) to step with, and the reasons of every refused assignment."""
+        """The actions (1, K) to step with, and the reasons of every refused assignment."""
         e = self.engine
-        kinds = np.zeros((1, e.k), np.int8)
+        actions = np.zeros((1, e.k), np.int8)
         if slot != e.slot:
-            return kinds, [Refusal("wrong_slot", f"{len(assignments)} assignments for slot "
-                                                 f"{slot}, but the current slot is {e.slot}")]
+            return actions, [Refusal("wrong_slot", f"{len(assignments)} assignments for slot "
+                                                   f"{slot}, but the current slot is {e.slot}")]
         reasons = []
         heads = e.queues.peek(e.k)
         waiting = set(waiting_tasks(e).task_id.tolist())
@@ -133,7 +133,7 @@ class SimWorld:
             if not 0 <= a.robot < e.k:
                 reasons.append(Refusal("unknown_robot",
                                        f"robot {a.robot} unknown (fleet of {e.k})"))
-            elif kinds[0, a.robot] != IDLE:
+            elif actions[0, a.robot] != IDLE:
                 reasons.append(Refusal("assigned_twice", f"robot {a.robot} assigned twice"))
             elif e.busy[0, a.robot]:
                 reasons.append(Refusal("busy_robot",
@@ -144,24 +144,24 @@ class SimWorld:
                 reasons.append(Refusal("not_waiting", f"task {a.task_id} is not waiting"))
             else:
                 q, n = a.kind - 1, taken[a.kind]
-                head_valid = n < e.k and heads[4][0, q, n]
-                expected = int(heads[0][0, q, n]) if head_valid else None
+                head_valid = n < e.k and heads.valid[0, q, n]
+                expected = int(heads.task_id[0, q, n]) if head_valid else None
                 if a.task_id != expected:
                     reasons.append(Refusal("not_next", f"task {a.task_id} is not next in the "
                                            f"{KIND_NAMES[a.kind]} queue (next is {expected})"))
                 else:
-                    kinds[0, a.robot] = a.kind
+                    actions[0, a.robot] = a.kind
                     taken[a.kind] += 1
-        return kinds, reasons
+        return actions, reasons
 
     def apply(self, slot: int, assignments: list[Assignment]) -> list[Refusal]:
         """Check a decision; step the slot unless it was for another slot. Returns the refusals."""
-        kinds, refusals = self.check(slot, assignments)
+        actions, refusals = self.check(slot, assignments)
         current = slot == self.slot
         self.rejected_total += len(refusals) if current else len(assignments)
         self._reasons += [r.text for r in refusals]
         if current:
-            self._step(kinds)
+            self._step(actions)
         return refusals
 
     def skip(self) -> None:
@@ -169,7 +169,7 @@ class SimWorld:
         self.missed_total += 1
         self._step(np.zeros((1, self.engine.k), np.int8))
 
-    def _step(self, kinds: np.ndarray) -> None:
+    def _step(self, actions: np.ndarray) -> None:
         # the next report carries the refusals gathered while this slot was decided
         self._reported, self._reasons = self._reasons, []
-        self.engine.step(kinds)
+        self.engine.step(actions)

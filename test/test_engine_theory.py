@@ -198,7 +198,6 @@ def test_slotted_chain_tends_to_the_hetero_ctmc(slowest_first):
 # rho 0.85 with K = 10) still costs 3% of Lq in the window at 0.85; the window's exact
 # expectation includes it, the stationary value does not.
 MMK_CASES = [
-    # K, rho, warehouses, slots, warm-up
     # K, rho, warehouses, slots, warm-up, the smallest rate error (b) must see
     pytest.param(4, 0.5, 300, 1200, 250, 0.2, id="rho0.5"),
     pytest.param(10, 0.85, 400, 2400, 1000, 0.05, id="rho0.85"),
@@ -297,8 +296,8 @@ def route_runs():
         rows = []
         view = eng.view()
         for _ in range(720):
-            kinds = fcfs_fastest(view, action_mask(view))
-            step = eng.step(kinds)
+            actions = fcfs_fastest(view, action_mask(view))
+            step = eng.step(actions)
             go = step.dispatch.kind != IDLE
             start_block = np.where(go, view.robots.row > 0, start_block)
             tasks_before = np.where(go, started, tasks_before)

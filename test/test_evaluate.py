@@ -21,8 +21,8 @@ from wms_scheduler.evaluation import (
     METRICS,
     evaluate,
     evaluation_seed,
-    load_rho,
     resolve_policies,
+    rho_of,
 )
 from wms_scheduler.policies import fcfs_fastest, make_policy
 from wms_scheduler.ppo import PPOConfig
@@ -85,7 +85,7 @@ def test_mean_queue_and_wait_obey_littles_law():
 
 def test_rho_is_analyze_rho():
     for cfg in load_preset("paper_heavy") + PAPER:
-        assert load_rho(cfg) == pytest.approx(warehouse_analysis(cfg)["rho"], rel=1e-12)
+        assert rho_of(cfg) == pytest.approx(warehouse_analysis(cfg)["rho"], rel=1e-12)
 
 
 # Seeds and batching --------------------------------------------------------------------
@@ -231,7 +231,7 @@ def test_unstable_rates_warn_with_rho(capsys):
                         "6,6", "--episodes", "2", "--json")
     assert rc == 0
     (w,) = json.loads(out)["warehouses"]
-    rho = load_rho(W1.replace(rate_storage_per_min=6.0, rate_retrieval_per_min=6.0))
+    rho = rho_of(W1.replace(rate_storage_per_min=6.0, rate_retrieval_per_min=6.0))
     assert w["rho"] == pytest.approx(rho) and rho > 1 and not w["stable"]
     assert w["theory"]["ctmc_lq"] is None
     assert f"rho = {rho:.2f}" in err and "unstable" in err and w["warnings"]

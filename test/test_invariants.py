@@ -82,30 +82,30 @@ def test_every_task_arrives_once_is_dispatched_once_and_completes_once(scenario)
         mask = action_mask(view)
         free = view.robots.free
         if policy is None:
-            kinds = raw.integers(0, 3, size=(n, k)).astype(np.int8)
+            actions = raw.integers(0, 3, size=(n, k)).astype(np.int8)
         else:
-            kinds = policy(view, mask)
+            actions = policy(view, mask)
             # the policy only uses allowed actions
-            assert kinds.shape == (n, k) and np.isin(kinds, (IDLE, STORAGE, RETRIEVAL)).all()
-            assert np.take_along_axis(mask, kinds[..., None].astype(np.int64), -1).all()
+            assert actions.shape == (n, k) and np.isin(actions, (IDLE, STORAGE, RETRIEVAL)).all()
+            assert np.take_along_axis(mask, actions[..., None].astype(np.int64), -1).all()
         # the mask: idle always allowed, a kind only for a free robot with a task waiting
         assert mask[..., IDLE].all()
         for q, kind in enumerate((STORAGE, RETRIEVAL)):
             assert np.array_equal(mask[..., kind], free & (view.queue_len[:, q:q + 1] > 0))
 
-        step = eng.step(kinds)
+        step = eng.step(actions)
         d, ev = step.dispatch, step.events
 
         # the decision ------------------------------------------------------------------
         assert np.all(d.kind[~free] == IDLE)                        # a busy robot gets nothing
-        assert np.all((d.kind == IDLE) | (d.kind == kinds))        # only what was asked
+        assert np.all((d.kind == IDLE) | (d.kind == actions))        # only what was asked
         assert np.all(d.counts <= view.queue_len)                  # never more than waits
         assert np.array_equal(step.queue_after, view.queue_len - d.counts)
         for e in range(n):
             refused = 0
             for kind in (STORAGE, RETRIEVAL):
                 q = kind - 1
-                asking = [r for r in range(k) if free[e, r] and kinds[e, r] == kind]
+                asking = [r for r in range(k) if free[e, r] and actions[e, r] == kind]
                 # over-assignment: granted in fleet order, as many as wait
                 granted = asking[: view.queue_len[e, q]]
                 assert [r for r in range(k) if d.kind[e, r] == kind] == granted
@@ -119,7 +119,7 @@ def test_every_task_arrives_once_is_dispatched_once_and_completes_once(scenario)
                     assert d.arrival_s[e, r] == time_a
                     assert task not in dispatched[e]                # dispatched at most once
                     dispatched[e][task] = (t, r)
-            refused += int(np.sum((kinds[e] != IDLE) & ~free[e]))  # busy robots that asked
+            refused += int(np.sum((actions[e] != IDLE) & ~free[e]))  # busy robots that asked
             assert d.refused[e] == refused
         assert np.all(d.task_id[d.kind == IDLE] == 0)
 
@@ -237,13 +237,13 @@ def test_task_queues_match_deques(program):
                         np.array(cols, np.int16), np.array(times))
             grew |= queues.capacity > before
         else:
-            kinds = np.array(op[1], np.int8).reshape(n, k)
+            actions = np.array(op[1], np.int8).reshape(n, k)
             free = np.array(op[2], bool).reshape(n, k)
-            d = queues.dispatch(kinds, free)
+            d = queues.dispatch(actions, free)
             for e in range(n):
                 refused = 0
                 for r in range(k):
-                    kind = int(kinds[e, r])
+                    kind = int(actions[e, r])
                     if kind == IDLE:
                         assert d.kind[e, r] == IDLE
                         continue
@@ -293,7 +293,8 @@ def test_task_queues_grow_beyond_the_initial_capacity_and_keep_fcfs_order():
     assert d.task_id.tolist() == [[1, 2]]
     push(6)                                   # head at 2, tail at 9 > 4: wraps, then grows
     assert queues.capacity >= 7 and queues.length.tolist() == [[7, 0]]
-    task_id, *_, valid = queues.peek(8)
-    assert task_id[0, 0, :7].tolist() == [3, 4, 5, 6, 7, 8, 9] and valid[0, 0].sum() == 7
+    heads = queues.peek(8)
+    assert heads.task_id[0, 0, :7].tolist() == [3, 4, 5, 6, 7, 8, 9]
+    assert heads.valid[0, 0].sum() == 7
     d = queues.dispatch(np.full((1, 8), STORAGE), np.ones((1, 8), bool))
     assert d.task_id[0].tolist() == [3, 4, 5, 6, 7, 8, 9, 0] and d.refused.tolist() == [1]

@@ -59,8 +59,8 @@ def test_fcfs_fastest_gives_the_oldest_task_across_kinds_to_the_fastest_free_rob
     # 10 s) -> robot 3 (2.5 m/s); next (storage, 30 s) -> robot 0; busy robot 2 idle.
     tasks = [[(STORAGE, 5.0, 1, 1), (STORAGE, 30.0, 2, 2), (RETRIEVAL, 10.0, 3, 3)]]
     view, _ = _view(tasks, [[True, True, False, True]], [[1.0, 3.0, 2.0, 2.5]])
-    kinds = fcfs_fastest(view, action_mask(view))
-    assert kinds.tolist() == [[STORAGE, STORAGE, IDLE, RETRIEVAL]]
+    actions = fcfs_fastest(view, action_mask(view))
+    assert actions.tolist() == [[STORAGE, STORAGE, IDLE, RETRIEVAL]]
 
 
 def test_fcfs_fastest_batched_fewer_tasks_than_robots_and_empty_queues():
@@ -72,8 +72,8 @@ def test_fcfs_fastest_batched_fewer_tasks_than_robots_and_empty_queues():
     free = [[True, True, True], [True, True, True], [True, False, True]]
     speed = [[1.0, 2.0, 1.5], [1.0, 2.0, 1.5], [1.0, 2.0, 1.5]]
     view, _ = _view(tasks, free, speed)
-    kinds = fcfs_fastest(view, action_mask(view))
-    assert kinds.tolist() == [[IDLE, RETRIEVAL, IDLE], [IDLE, IDLE, IDLE],
+    actions = fcfs_fastest(view, action_mask(view))
+    assert actions.tolist() == [[IDLE, RETRIEVAL, IDLE], [IDLE, IDLE, IDLE],
                               [STORAGE, IDLE, RETRIEVAL]]
 
 
@@ -98,9 +98,9 @@ def test_fcfs_fastest_on_an_unsorted_fleet_hands_out_one_kind_in_fleet_order():
     # goes to it. This pins that documented behaviour (presets list fleets fastest first).
     view, queues = _view([[(STORAGE, 5.0, 1, 1), (STORAGE, 6.0, 2, 2)]],
                          [[True, True]], [[1.0, 3.0]])
-    kinds = fcfs_fastest(view, action_mask(view))
-    assert kinds.tolist() == [[STORAGE, STORAGE]]
-    d = queues.dispatch(kinds, view.robots.free)
+    actions = fcfs_fastest(view, action_mask(view))
+    assert actions.tolist() == [[STORAGE, STORAGE]]
+    d = queues.dispatch(actions, view.robots.free)
     assert d.arrival_s.tolist() == [[5.0, 6.0]]
 
 
@@ -140,9 +140,9 @@ def test_nearest_picks_the_shorter_route_per_robot():
     tasks = [[(STORAGE, 1.0, 4, 5), (RETRIEVAL, 2.0, 1, 1)],
              [(STORAGE, 1.0, 1, 1), (RETRIEVAL, 2.0, 4, 5)]]
     view, _ = _view(tasks, [[True], [True]], [[1.0], [1.0]], row=[[0], [4]], col=[[0], [5]])
-    kinds = nearest(lay)(view, action_mask(view))
+    actions = nearest(lay)(view, action_mask(view))
     # 0: retrieval 2 d2(1,1) < storage d2(4,5).  1: retrieval d2(4,5) < storage d2(4,5)+d2(1,1)
-    assert kinds.tolist() == [[RETRIEVAL], [RETRIEVAL]]
+    assert actions.tolist() == [[RETRIEVAL], [RETRIEVAL]]
     # the robot at the stations with a near storage item and a far retrieval: storage
     view, _ = _view([[(STORAGE, 1.0, 1, 1), (RETRIEVAL, 2.0, 4, 5)]], [[True]], [[1.0]])
     assert nearest(lay)(view, action_mask(view)).tolist() == [[STORAGE]]
@@ -167,9 +167,9 @@ def test_nearest_equals_its_reference_on_random_views():
     row = np.where(at_block, rng.integers(1, 6, (n, k)), 0)
     col = np.where(at_block, rng.integers(1, 7, (n, k)), 0)
     view, _ = _view(tasks, free, np.ones((n, k)), row=row, col=col)
-    kinds = nearest(lay)(view, action_mask(view))
-    assert np.array_equal(kinds, _nearest_reference(view, lay))
-    assert np.take_along_axis(action_mask(view), kinds[..., None].astype(int), -1).all()
+    actions = nearest(lay)(view, action_mask(view))
+    assert np.array_equal(actions, _nearest_reference(view, lay))
+    assert np.take_along_axis(action_mask(view), actions[..., None].astype(int), -1).all()
 
 
 # random -----------------------------------------------------------------------------------
@@ -193,14 +193,14 @@ def test_random_respects_the_mask_and_is_uniform():
     both = [[(STORAGE, 1.0, 1, 1), (RETRIEVAL, 2.0, 1, 1)]] * n
     view, _ = _view(both, [[True, False]] * n, [[1.0, 1.0]] * n)
     policy = random_policy(np.random.default_rng(1))
-    kinds = policy(view, action_mask(view))
-    _uniformity(kinds[:, 0], [IDLE, STORAGE, RETRIEVAL])
-    assert np.all(kinds[:, 1] == IDLE)
+    actions = policy(view, action_mask(view))
+    _uniformity(actions[:, 0], [IDLE, STORAGE, RETRIEVAL])
+    assert np.all(actions[:, 1] == IDLE)
     only_storage = [[(STORAGE, 1.0, 1, 1)]] * n
     view, _ = _view(only_storage, [[True, True]] * n, [[1.0, 1.0]] * n)
-    kinds = policy(view, action_mask(view))
-    _uniformity(kinds[:, 0], [IDLE, STORAGE])
-    _uniformity(kinds[:, 1], [IDLE, STORAGE])
+    actions = policy(view, action_mask(view))
+    _uniformity(actions[:, 0], [IDLE, STORAGE])
+    _uniformity(actions[:, 1], [IDLE, STORAGE])
     # the mask, not the view, is what it obeys: a mask allowing only retrieval
     mask = np.zeros((n, 2, 3), bool)
     mask[..., RETRIEVAL] = True
@@ -211,11 +211,11 @@ def test_random_never_idle_idles_only_when_nothing_waits():
     n = 4000
     view, _ = _view([[(STORAGE, 1.0, 1, 1), (RETRIEVAL, 2.0, 1, 1)]] * n, [[True]] * n,
                     [[1.0]] * n)
-    kinds = random_policy(np.random.default_rng(2), never_idle=True)(view, action_mask(view))
-    _uniformity(kinds[:, 0], [STORAGE, RETRIEVAL])
+    actions = random_policy(np.random.default_rng(2), never_idle=True)(view, action_mask(view))
+    _uniformity(actions[:, 0], [STORAGE, RETRIEVAL])
     view, _ = _view([[]] * 10, [[True]] * 10, [[1.0]] * 10)
-    kinds = random_policy(np.random.default_rng(2), never_idle=True)(view, action_mask(view))
-    assert np.all(kinds == IDLE)
+    actions = random_policy(np.random.default_rng(2), never_idle=True)(view, action_mask(view))
+    assert np.all(actions == IDLE)
 
 
 def test_random_policy_is_seeded():
@@ -233,8 +233,8 @@ def test_longest_queue_takes_from_the_longer_queue_as_it_shrinks():
               (RETRIEVAL, 4.0, 1, 1), (RETRIEVAL, 5.0, 1, 1)]]
     view, _ = _view(tasks, [[True, True, False, True, True, True, True]], [[1.0] * 7])
     # 3 vs 2: S (2 vs 2, tie -> storage) S (1 vs 2) R (1 vs 1) S (0 vs 1) R, then nothing
-    kinds = longest_queue(view, action_mask(view))
-    assert kinds.tolist() == [[STORAGE, STORAGE, IDLE, RETRIEVAL, STORAGE, RETRIEVAL, IDLE]]
+    actions = longest_queue(view, action_mask(view))
+    assert actions.tolist() == [[STORAGE, STORAGE, IDLE, RETRIEVAL, STORAGE, RETRIEVAL, IDLE]]
 
 
 @pytest.mark.parametrize("name", HEURISTICS)
@@ -243,11 +243,11 @@ def test_every_heuristic_respects_the_mask(name):
     n, k = 300, 5
     view, queues = _random_view(rng, n, k)
     mask = action_mask(view)
-    kinds = make_policy(name, LAYOUT, seed=1)(view, mask)
-    assert kinds.shape == (n, k) and kinds.dtype == np.int8
-    assert np.take_along_axis(mask, kinds[..., None].astype(int), -1).all()
+    actions = make_policy(name, LAYOUT, seed=1)(view, mask)
+    assert actions.shape == (n, k) and actions.dtype == np.int8
+    assert np.take_along_axis(mask, actions[..., None].astype(int), -1).all()
     if name == "random_never_idle":   # as many free robots act as there are tasks waiting
-        asked = (kinds != IDLE).sum(1)
+        asked = (actions != IDLE).sum(1)
         assert np.array_equal(asked, np.minimum(view.robots.free.sum(1), view.queue_len.sum(1)))
 
 

@@ -56,13 +56,13 @@ class WarehouseVecEnv:
 
     def step(self, actions: np.ndarray):
         step = self.engine.step(np.asarray(actions, np.int8))
-        r = reward(self.reward_cfg, step.dispatch.counts, step.queue_after)
+        rewards = reward(self.reward_cfg, step.dispatch.counts, step.queue_after)
         info = {"queue": step.queue_after.sum(1), "dispatched": step.dispatch.counts,
                 "completed": step.completed, "refused": step.dispatch.refused,
                 "episode_end": (self.engine.slot - self._start) % self.episode_slots == 0}
         obs, mask = self._observe()
         never = np.zeros(self.num_envs, bool)
-        return obs, mask, r, never, never, info
+        return obs, mask, rewards, never, never, info
 
 
 class WarehouseEnv(gym.Env):
@@ -92,11 +92,11 @@ class WarehouseEnv(gym.Env):
         return obs[0], {"action_mask": self._env_mask()}
 
     def step(self, action):
-        obs, _, r, _, _, info = self._env.step(np.asarray(action).reshape(1, -1))
+        obs, _, rewards, _, _, info = self._env.step(np.asarray(action).reshape(1, -1))
         self._slots += 1
         truncated = self._slots >= self.config.episode_slots   # the time limit
         out = {"action_mask": self._env_mask(), "queue": int(info["queue"][0])}
-        return obs[0], float(r[0]), False, truncated, out
+        return obs[0], float(rewards[0]), False, truncated, out
 
     def _env_mask(self) -> np.ndarray:
         return action_mask(self._env.engine.view())[0]

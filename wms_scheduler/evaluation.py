@@ -92,7 +92,7 @@ def evaluation_seed(seed: int, group: int = 0) -> int:
     return EVAL_SEED_BASE + _GROUPS_PER_SEED * seed + group
 
 
-def load_rho(cfg: WarehouseConfig) -> float:
+def rho_of(cfg: WarehouseConfig) -> float:
     """lambda / mu of a configuration, route-model service means (what `analyze` calls rho)."""
     lam = float(cfg.rate_per_s.sum())
     return lam / float((1.0 / service_means_s(cfg, "route")).sum())
@@ -119,10 +119,10 @@ def _split_policy(row_policies: list[Policy]) -> Policy:
     parts = [(p, np.flatnonzero(owner == id(p))) for p in distinct]
 
     def act(view: SlotView, mask: np.ndarray) -> np.ndarray:
-        kinds = np.empty(mask.shape[:2], np.int8)
+        actions = np.empty(mask.shape[:2], np.int8)
         for policy, idx in parts:
-            kinds[idx] = policy(_rows(view, idx), mask[idx])
-        return kinds
+            actions[idx] = policy(_rows(view, idx), mask[idx])
+        return actions
 
     return act
 
@@ -184,7 +184,7 @@ def evaluate(configs: Sequence[WarehouseConfig], policies: Policy | Sequence[Pol
             samples = {k: np.asarray(v[rows], np.float64) for k, v in per_row.items()}
             estimates = {k: Estimate(*mean_ci(v, confidence)) for k, v in samples.items()}
             results[i] = Evaluation(configs[i], episodes, summary.slots, engine_seed,
-                                    load_rho(configs[i]), estimates, samples)
+                                    rho_of(configs[i]), estimates, samples)
     return results
 
 

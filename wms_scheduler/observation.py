@@ -43,26 +43,27 @@ def observation_size(name: str, n_robots: int) -> int:
 
 
 def encode(name: str, view: SlotView, layout: Layout) -> np.ndarray:
-    r = view.robots
-    busy = (~r.free).astype(np.float32)
+    robots = view.robots
+    busy = (~robots.free).astype(np.float32)
     paper = np.concatenate([view.queue_len, view.dispatched, view.arrivals, busy], axis=1)
     if name == "paper":
         return paper.astype(np.float32)
     if name not in OBSERVATIONS:
         observation_size(name, view.n_robots)  # raises with the known names
-    fastest = r.speed_mps.max(axis=1, keepdims=True)
+    fastest = robots.speed_mps.max(axis=1, keepdims=True)
     head_age = np.where(view.head_valid[:, :, 0], view.now_s - view.head_arrival_s[:, :, 0], 0.0)
     if name == "per_robot":
         return _per_robot(view, layout, busy, fastest, head_age)
-    per_robot = np.stack([busy, r.speed_mps / fastest, r.remaining_s / 100.0,
-                          r.row / layout.P, r.col / layout.Q], axis=2).reshape(view.n, -1)
+    per_robot = np.stack([busy, robots.speed_mps / fastest, robots.remaining_s / 100.0,
+                          robots.row / layout.P, robots.col / layout.Q],
+                         axis=2).reshape(view.n, -1)
     return np.concatenate([paper, per_robot, head_age / 60.0], axis=1).astype(np.float32)
 
 
 def _per_robot(view: SlotView, layout: Layout, busy: np.ndarray, fastest: np.ndarray,
                head_age: np.ndarray) -> np.ndarray:
-    r = view.robots
-    n_free = r.free.sum(axis=1, keepdims=True)
+    robots = view.robots
+    n_free = robots.free.sum(axis=1, keepdims=True)
     glob = np.concatenate([view.queue_len, view.dispatched, view.arrivals, head_age / 60.0,
                            n_free], axis=1)
     # each robot's service time for each queue's head task (the engine's route model);
@@ -70,13 +71,13 @@ def _per_robot(view: SlotView, layout: Layout, busy: np.ndarray, fastest: np.nda
     times, gaps = [], []
     for q, kind in enumerate((STORAGE, RETRIEVAL)):
         valid = view.head_valid[:, q, :1]
-        length, _, _ = travel.route_m(layout, kind, r.row, r.col, view.head_row[:, q, :1],
-                                      view.head_col[:, q, :1])
-        t = np.where(valid, length / r.speed_mps + r.pick_place_s, 0.0)
-        best = np.where(r.free, t, np.inf).min(axis=1, keepdims=True)
+        length, _, _ = travel.route_m(layout, kind, robots.row, robots.col,
+                                      view.head_row[:, q, :1], view.head_col[:, q, :1])
+        t = np.where(valid, length / robots.speed_mps + robots.pick_place_s, 0.0)
+        best = np.where(robots.free, t, np.inf).min(axis=1, keepdims=True)
         times.append(t)
         gaps.append(np.where(valid & np.isfinite(best), t - best, 0.0))
-    robots = np.stack([busy, r.speed_mps / fastest, r.remaining_s / 100.0, r.row / layout.P,
-                       r.col / layout.Q, times[0] / 100.0, times[1] / 100.0, gaps[0] / 100.0,
-                       gaps[1] / 100.0], axis=2)
-    return np.concatenate([glob, robots.reshape(view.n, -1)], axis=1).astype(np.float32)
+    blocks = np.stack([busy, robots.speed_mps / fastest, robots.remaining_s / 100.0,
+                       robots.row / layout.P, robots.col / layout.Q, times[0] / 100.0,
+                       times[1] / 100.0, gaps[0] / 100.0, gaps[1] / 100.0], axis=2)
+    return np.concatenate([glob, blocks.reshape(view.n, -1)], axis=1).astype(np.float32)

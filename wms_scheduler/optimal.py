@@ -357,7 +357,7 @@ class StartMasks(NamedTuple):
 
 
 def policy_start_masks(mdp: SlotMDP, policy: Policy, seeds=(0,)) -> StartMasks:
-    """What a policy function (view, mask) -> kinds starts in every state: its own code run
+    """What a policy function (view, mask) -> actions starts in every state: its own code run
     on :func:`state_views` of each seed, its requests granted by the queues' own rule
     (TaskQueues.dispatch). Where agreement < 1 the policy looks at more than (Q, busy)
     (the split, ages, positions, its random draws) and ``start`` is its most common choice.
@@ -365,8 +365,8 @@ def policy_start_masks(mdp: SlotMDP, policy: Policy, seeds=(0,)) -> StartMasks:
     votes = np.zeros((mdp.n_states, mdp.n_masks), np.int64)
     for seed in seeds:
         state, view, queues = state_views(mdp, seed)
-        kinds = np.asarray(policy(view, action_mask(view)))
-        granted = queues.dispatch(kinds, view.robots.free).kind
+        actions = np.asarray(policy(view, action_mask(view)))
+        granted = queues.dispatch(actions, view.robots.free).kind
         started = ((granted != IDLE).astype(np.int64) << np.arange(mdp.k)).sum(1)
         np.add.at(votes, (state, started), 1)
     return StartMasks(votes.argmax(1), votes.max(1) / votes.sum(1))
@@ -389,7 +389,7 @@ def heuristic_start(mdp: SlotMDP, name: str, seeds=(0, 1, 2)) -> np.ndarray:
 
 
 class TablePolicy:
-    """A table of start masks as a policy function (view, mask) -> kinds (N, K).
+    """A table of start masks as a policy function (view, mask) -> actions (N, K).
 
     Looks up (min(Q, q_max), busy flags); the robots to start ask, in fleet order, for
     storage while storage tasks are left, then for retrieval, so the queues grant every

@@ -1,4 +1,4 @@
-"""Heuristic scheduling policies: pure functions (view, mask) -> kinds, batched over N.
+"""Heuristic scheduling policies: pure functions (view, mask) -> actions, batched over N.
 
 A policy returns, for every robot, IDLE, STORAGE or RETRIEVAL (the paper's per-robot
 action); the queues then hand each robot the next task of its kind, in fleet order.
@@ -41,14 +41,14 @@ def random_policy(rng: np.random.Generator, never_idle: bool = False) -> Policy:
         rows = np.arange(n)
         left = view.queue_len.astype(np.int64)                     # (N, 2) untaken, per kind
         noise = rng.random((n, k, 2))
-        kinds = np.full((n, k), IDLE, np.int8)
+        actions = np.full((n, k), IDLE, np.int8)
         for robot in range(k):
             can = (left > 0) & mask[:, robot, [STORAGE, RETRIEVAL]]
             pick = np.where(can, noise[:, robot], -1.0).argmax(-1)
-            acts = can.any(-1)
-            kinds[:, robot] = np.where(acts, np.where(pick == 0, STORAGE, RETRIEVAL), IDLE)
-            left[rows, pick] -= acts
-        return kinds
+            takes = can.any(-1)
+            actions[:, robot] = np.where(takes, np.where(pick == 0, STORAGE, RETRIEVAL), IDLE)
+            left[rows, pick] -= takes
+        return actions
 
     return act
 
@@ -66,8 +66,8 @@ def fcfs_fastest(view: SlotView, mask: np.ndarray) -> np.ndarray:
     by_speed = np.argsort(key, axis=1, kind="stable")
     rank = np.empty_like(by_speed)
     np.put_along_axis(rank, by_speed, np.arange(k)[None, :].repeat(n, 0), axis=1)
-    kinds = np.take_along_axis(task_kind, rank, axis=1)
-    return np.where(free, kinds, IDLE).astype(np.int8)
+    actions = np.take_along_axis(task_kind, rank, axis=1)
+    return np.where(free, actions, IDLE).astype(np.int8)
 
 
 def nearest(layout: Layout) -> Policy:
@@ -75,24 +75,26 @@ def nearest(layout: Layout) -> Policy:
         n, k = view.n, view.n_robots
         rows = np.arange(n)
         taken = np.zeros((n, 2), np.int64)  # head tasks already given this slot, per kind
-        kinds = np.zeros((n, k), np.int8)
-        r = view.robots
+        actions = np.zeros((n, k), np.int8)
+        robots = view.robots
         for robot in range(k):
             best_len = np.full(n, np.inf)
             best_kind = np.full(n, IDLE, np.int8)
             for q, kind in enumerate((STORAGE, RETRIEVAL)):
                 idx = np.minimum(taken[:, q], k - 1)
-                valid = view.head_valid[rows, q, idx] & (taken[:, q] < k) & r.free[:, robot]
-                length, _, _ = travel.route_m(layout, kind, r.row[:, robot], r.col[:, robot],
+                valid = (view.head_valid[rows, q, idx] & (taken[:, q] < k)
+                         & robots.free[:, robot])
+                length, _, _ = travel.route_m(layout, kind, robots.row[:, robot],
+                                              robots.col[:, robot],
                                               view.head_row[rows, q, idx],
                                               view.head_col[rows, q, idx])
                 better = valid & (length < best_len)
                 best_len = np.where(better, length, best_len)
                 best_kind = np.where(better, kind, best_kind)
-            kinds[:, robot] = best_kind
+            actions[:, robot] = best_kind
             taken[:, 0] += best_kind == STORAGE
             taken[:, 1] += best_kind == RETRIEVAL
-        return kinds
+        return actions
 
     return act
 
@@ -100,17 +102,17 @@ def nearest(layout: Layout) -> Policy:
 def longest_queue(view: SlotView, mask: np.ndarray) -> np.ndarray:
     n, k = view.n, view.n_robots
     left = view.queue_len.astype(np.int64).copy()
-    kinds = np.zeros((n, k), np.int8)
+    actions = np.zeros((n, k), np.int8)
     for robot in range(k):
         free = view.robots.free[:, robot]
         pick_storage = left[:, 0] >= left[:, 1]
         kind = np.where(pick_storage, STORAGE, RETRIEVAL)
         has = np.where(pick_storage, left[:, 0], left[:, 1]) > 0
         choose = free & has
-        kinds[:, robot] = np.where(choose, kind, IDLE)
+        actions[:, robot] = np.where(choose, kind, IDLE)
         left[:, 0] -= choose & pick_storage
         left[:, 1] -= choose & ~pick_storage
-    return kinds
+    return actions
 
 
 HEURISTICS = ("random", "random_never_idle", "fcfs_fastest", "nearest", "longest_queue")

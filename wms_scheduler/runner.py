@@ -52,7 +52,7 @@ def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed:
     n = engine.n
     records: list[SlotRecord] = []
     q_sum = np.zeros(n)
-    r_sum = np.zeros(n)
+    reward_sum = np.zeros(n)
     busy_sum = np.zeros(n)
     wait_sum = np.zeros(n)
     waits = np.zeros(n)
@@ -61,14 +61,14 @@ def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed:
     view = engine.view()
     for t in range(slots):
         step = engine.step(policy(view, action_mask(view)))
-        r = reward(reward_cfg, step.dispatch.counts, step.queue_after)
+        rewards = reward(reward_cfg, step.dispatch.counts, step.queue_after)
         busy = engine.busy.sum(1) + step.completed.sum(1)  # busy during the slot
         if keep_records:
             records.append(SlotRecord(step.queue_after, step.dispatch.counts, step.completed,
-                                      step.arrivals, busy, r))
+                                      step.arrivals, busy, rewards))
         if t >= warmup:
             q_sum += step.queue_after.sum(1)
-            r_sum += r
+            reward_sum += rewards
             busy_sum += busy
             go = step.dispatch.kind != IDLE
             wait_sum += np.where(go, view.now_s - step.dispatch.arrival_s, 0.0).sum(1)
@@ -84,7 +84,7 @@ def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed:
         mean_wait_s=wait_sum / np.maximum(waits, 1),
         throughput_per_min=done / minutes,
         utilization=busy_sum / (counted * engine.k),
-        mean_reward=r_sum / counted,
+        mean_reward=reward_sum / counted,
         arrived=arrived,
         completed=done,
     )

@@ -84,9 +84,10 @@ class Scheduler:
                 notes.append(("resync", "queue mirror disagrees with the report at slot "
                                         f"{report.slot}: rebuilt from its waiting list"))
             self._rebuild(report.waiting)
-        r = report.robots
-        robots = RobotArrays(~r.busy[None], r.speed_mps[None], r.pick_place_s[None],
-                             r.remaining_s[None], r.row[None], r.col[None])
+        reported = report.robots
+        robots = RobotArrays(~reported.busy[None], reported.speed_mps[None],
+                             reported.pick_place_s[None], reported.remaining_s[None],
+                             reported.row[None], reported.col[None])
         view = build_view(report.slot, report.now_s, self.queues, robots,
                           kind_counts(report.arrivals), self.dispatched)
         d = self.queues.dispatch(self.policy(view, action_mask(view)), robots.free)
@@ -116,8 +117,8 @@ class Scheduler:
         length = self.queues.length[0]
         if not np.array_equal(length, kind_counts(waiting)[0]):
             return False
-        task_id, *_, valid = self.queues.peek(int(length.max()) if length.max() else 1)
-        return np.array_equal(task_id[0][valid[0]], waiting.task_id)
+        heads = self.queues.peek(int(length.max()) if length.max() else 1)
+        return np.array_equal(heads.task_id[0][heads.valid[0]], waiting.task_id)
 
     def _rebuild(self, waiting: Tasks) -> None:
         self.queues = TaskQueues(1)

@@ -153,7 +153,7 @@ def load_agent(path: Path) -> tuple[PPO, dict]:
 
 def agent_policy(agent: PPO, observation: str, layout: Layout,
                  deterministic: bool = True) -> Policy:
-    """A trained agent as a heuristic-shaped Policy (view, mask) -> kinds, for the runner,
+    """A trained agent as a heuristic-shaped Policy (view, mask) -> actions, for the runner,
     the evaluation and the node; it acts without learning (the normaliser stays fixed)."""
 
     def act(view: SlotView, mask: np.ndarray) -> np.ndarray:

@@ -331,8 +331,8 @@ def engine_replications(setup: PeerSetup, n: int | None = None) -> list[dict]:
     # tasks still waiting at T
     depth = int(engine.queues.length.max())
     if depth:
-        _, _, _, arrival, valid = engine.queues.peek(depth)
-        integral += np.where(valid, hi - np.maximum(arrival, lo), 0.0).sum((1, 2))
+        heads = engine.queues.peek(depth)
+        integral += np.where(heads.valid, hi - np.maximum(heads.arrival_s, lo), 0.0).sum((1, 2))
     span = hi - lo
     w = wait_sum / np.maximum(waits, 1)
     post_slots = slots - math.ceil(lo / setup.slot_s)

@@ -144,7 +144,7 @@ def _differences(c) -> list[str]:
 class Trained(NamedTuple):
     """What a trainer hands back: the policy for evaluation and its measurements."""
 
-    policy: Callable     # (view, mask) -> kinds, deterministic
+    policy: Callable     # (view, mask) -> actions, deterministic
     env_steps: int
     wall_s: float        # training only
     cpu_s: float

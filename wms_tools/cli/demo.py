@@ -191,20 +191,20 @@ def federated_demo(args, configs, out: Path, console: Console) -> int:
     policies = {"FL (ROS)": str(out), "DL": str(out / "dl"), "fcfs_fastest": "fcfs_fastest",
                 "nearest": "nearest"}
     results = {}
-    for label_, spec in policies.items():
+    for policy_name, spec in policies.items():
         # the agents sample, as they did in training: each robot's most probable action
         # alone makes a young per-robot policy idle its robots all at once
         pols, _ = resolve_policies(spec, configs, sample=True)
-        results[label_] = evaluate(configs, pols, episodes=args.episodes)
+        results[policy_name] = evaluate(configs, pols, episodes=args.episodes)
     rows = []
     for i, cfg in enumerate(configs):
         queue = series.get(cfg.warehouse_id, {}).get("queue", np.zeros(0))
         row = {"warehouse": cfg.name, "slots_recorded": int(queue.size),
                "training_mean_queue": float(queue.mean()) if queue.size else None,
                "eq7_bound": warehouse_analysis(cfg)["eq7_lq"]}
-        for label_, evals in results.items():
+        for policy_name, evals in results.items():
             e = evals[i].estimates["mean_queue"]
-            row[label_] = {"mean_queue": e.mean, "ci95": e.half_width}
+            row[policy_name] = {"mean_queue": e.mean, "ci95": e.half_width}
         rows.append(row)
     t = Table(title=f"Mean tasks waiting after each decision, {args.episodes} evaluation "
                     f"episodes of {configs[0].episode_slots} slots (95% CI)")

@@ -111,10 +111,16 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
 
 
 def fed_server_node(params: dict[int, dict], learn: LearnOptions) -> NodeSpec:
+    """The fed_server of a --mode fl graph. It passes no `network`, so the server builds the
+    default (mlp, Table I) initial model, whose shapes depend on the fleet size: this graph
+    federates warehouses of one fleet size only. A per_robot federation of mixed fleets
+    needs the server's network:=per_robot and the WMSs' ppo.network: per_robot (a graph
+    file), which this builder does not set."""
     fleets = {m: WarehouseConfig.from_params(p).n_robots for m, p in params.items()}
     if len(set(fleets.values())) != 1:
-        raise ConfigError(f"--mode fl: fleets of {fleets} robots: the paper's model "
-                          "federates warehouses of one fleet size only")
+        raise ConfigError(f"--mode fl: fleets of {fleets} robots: this graph starts the "
+                          "fed_server with the mlp network, whose weights depend on the "
+                          "fleet size (per_robot federation needs a graph file)")
     observations = {p.get("observation", "paper") for p in params.values()}
     if len(observations) != 1:
         raise ConfigError(f"--mode fl: observations {sorted(observations)} differ")
