@@ -1,7 +1,7 @@
 """The WMS side of the rounds (paper Alg. 2) as a pure state machine: when to sync, whether
 to send, what to resend, which global model to wait for.
 
-One warehouse, as the WMS node (wms_scheduler/fed_link.py), the in-process trainer
+One warehouse, as the WMS node (wms_scheduler/node_federation.py), the in-process trainer
 (wms_scheduler/federated.py) and the federation benchmark drive it:
 
     rounds = ClientRounds(m)

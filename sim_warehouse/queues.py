@@ -1,4 +1,4 @@
-"""The WMS's two FCFS task queues (storage, retrieval) for N warehouses at once.
+"""The two FCFS task queues (storage, retrieval) of N warehouses at once, owned by the engine.
 
 Q = Q_I + Q_O evolves by paper eq 10,
     Q(t+1) = [Q(t) - I(t) - O(t)]^+ + Lambda_I(t+1) + Lambda_O(t+1),

@@ -16,7 +16,7 @@
     runner          run_policy: a policy on the batched engine, no ROS
     optimal         the optimum of a small warehouse: its slotted MDP, solved exactly
 
-The ROS side (layer 3): node.py, the wms_scheduler node, and fed_link.py, its side of the
+The ROS side (layer 3): node.py, the wms_scheduler node, and node_federation.py, its side of the
 federation over ROS topics. The engine, queues and view are sim_warehouse's (layer 0); the
 federation's core is fed_server's (layer 1).
 """

@@ -29,7 +29,7 @@ from ros_adapters.node_main import run_node
 from ros_adapters.once_logger import OnceLogger
 from ros_adapters.params import declare, validate_on_set, warehouse_config
 from sim_warehouse.config import ConfigError
-from wms_scheduler.fed_link import FED_DEFAULTS, FedLink
+from wms_scheduler.node_federation import FED_DEFAULTS, FedLink
 from wms_scheduler.policy_factory import (
     POLICY_PARAMS,
     RUNTIME_PARAMS,

@@ -6,7 +6,7 @@ its own process (``./wms run fed_wms fed_server``, signed mode: keys made here w
 :mod:`fed_server.signing` in a temporary directory), and the bench process emulates the
 warehouses' WMSs: each has its own rclpy context (hence its own DDS participant, as a WMS
 process has), a publisher on ``/fed/local_weights`` and subscriptions to ``/fed/round``
-and ``/fed/global_weights`` with the QoS of ``wms_scheduler.fed_link``, and a PPO agent of
+and ``/fed/global_weights`` with the QoS of ``wms_scheduler.node_federation``, and a PPO agent of
 the paper's architecture (``PPO(observation_size("paper", 10), [3] * 10)``; three seeds,
 shared round-robin). No WMS trains: the rounds carry the agents' fixed weights, and the
 server's work depends on their size, not their values. Each client follows the rounds as a
@@ -20,7 +20,8 @@ A round r, as the bench drives it:
    (``fed_server.client.make_update``) and its message, outside the timing;
 3. after a random pause in [0, TICK_S) (below), it publishes them one after another, each
    from its client's own writer; ``t0`` = just before the last one is published;
-4. every client, selected or not (every WMS checks every global, ``fed_link.on_global``),
+4. every client, selected or not (every WMS checks every global:
+   ``node_federation.FedLink.on_global``),
    converts the global model it receives and checks it with
    ``fed_server.client.check_global`` (size, sender, digest, the server's Ed25519
    signature, version, architecture, finite values); ``t1`` = when the last client's
