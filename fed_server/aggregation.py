@@ -18,12 +18,9 @@ the trimmed mean trims nothing and is the mean.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
-
-RULES = ("mean", "sample_weighted", "median", "trimmed_mean")
-"""The rule names, as in ``wms_msgs/FedRound.aggregation``."""
 
 Arrays = Mapping[str, np.ndarray]
 
@@ -59,24 +56,44 @@ def aggregate(updates: Sequence[tuple[Arrays, int]], rule: str = "mean", *,
     if rule == "sample_weighted" and (np.any(counts < 0) or counts.sum() <= 0):
         raise ValueError(f"sample_weighted: sample counts {counts.tolist()} must be >= 0 "
                          "and not all 0")
-    return {name: _combine([np.asarray(a[name], np.float64) for a, _ in updates],
-                           rule, counts, trim).astype(np.float32)
+    combine = RULES[rule]
+    return {name: combine([np.asarray(a[name], np.float64) for a, _ in updates],
+                          counts, trim).astype(np.float32)
             for name in first}
 
 
-def _combine(values: list[np.ndarray], rule: str, counts: np.ndarray,
-             trim: float) -> np.ndarray:
-    if rule == "mean":
-        return _ordered_sum(values, np.ones(len(values))) / len(values)
-    if rule == "sample_weighted":
-        return _ordered_sum(values, counts) / counts.sum()
-    stacked = np.stack(values)
-    if rule == "median":
-        return np.median(stacked, axis=0)
+# One function per rule. Each takes one tensor's values over the round's updates (float64,
+# in the server's order), their sample counts and the trim fraction.
+
+
+def mean(values: list[np.ndarray], counts: np.ndarray, trim: float) -> np.ndarray:
+    """Eq 18: the plain average; sample counts ignored."""
+    return _ordered_sum(values, np.ones(len(values))) / len(values)
+
+
+def sample_weighted(values: list[np.ndarray], counts: np.ndarray, trim: float) -> np.ndarray:
+    """McMahan et al.'s FedAvg: weighted by the sample counts."""
+    return _ordered_sum(values, counts) / counts.sum()
+
+
+def median(values: list[np.ndarray], counts: np.ndarray, trim: float) -> np.ndarray:
+    """Coordinate-wise median."""
+    return np.median(np.stack(values), axis=0)
+
+
+def trimmed_mean(values: list[np.ndarray], counts: np.ndarray, trim: float) -> np.ndarray:
+    """Coordinate-wise: the floor(trim * M-bar) largest and smallest values dropped."""
     # the tolerance keeps e.g. 0.29 * 100 (28.999...) at the 29 the user means
     cut = int(np.floor(trim * len(values) + 1e-9))
-    kept = np.sort(stacked, axis=0)[cut:len(values) - cut]
+    kept = np.sort(np.stack(values), axis=0)[cut:len(values) - cut]
     return _ordered_sum(list(kept), np.ones(len(kept))) / len(kept)
+
+
+Rule = Callable[[list[np.ndarray], np.ndarray, float], np.ndarray]
+
+RULES: dict[str, Rule] = {"mean": mean, "sample_weighted": sample_weighted,
+                          "median": median, "trimmed_mean": trimmed_mean}
+"""The rules by name; the names are those of ``wms_msgs/FedRound.aggregation``."""
 
 
 def _ordered_sum(values: list[np.ndarray], weights: np.ndarray) -> np.ndarray:

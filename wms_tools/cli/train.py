@@ -51,7 +51,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--local-epochs", type=int, default=FedConfig.local_epochs,
                    help="fl: Omega, PPO updates per warehouse per round "
                         f"(default {FedConfig.local_epochs})")
-    p.add_argument("--aggregation", choices=RULES, default=FedConfig.aggregation,
+    p.add_argument("--aggregation", choices=list(RULES), default=FedConfig.aggregation,
                    help=f"fl: aggregation rule (default {FedConfig.aggregation})")
     p.add_argument("--trim", type=float, default=FedConfig.trim,
                    help=f"fl: trimmed_mean's cut per end (default {FedConfig.trim})")
