@@ -227,9 +227,11 @@ class FedServerCore:
                                  keys=self.allow_list, max_bytes=c.max_bytes or None,
                                  weighted=c.aggregation == "sample_weighted")
         m = parse_sender(update.sender)
-        if authenticated(rejection) and self._stats[m].dropped:
-            self._stats[m].dropped = False  # it answers again: readmitted
-            self._stats[m].readmitted += 1
+        if authenticated(rejection):  # it passed the sender check: m is a warehouse
+            assert m is not None
+            if self._stats[m].dropped:
+                self._stats[m].dropped = False  # it answers again: readmitted
+                self._stats[m].readmitted += 1
         if rejection is not None:
             self._counts[rejection.code] += 1
             if m in self._stats and authenticated(rejection):
@@ -237,6 +239,7 @@ class FedServerCore:
             if self._open is not None:
                 self._open.rejections.append(rejection)
             return rejection
+        assert m is not None and self._open is not None  # accepted: for the open round
         self._open.updates[m] = update
         return None
 

@@ -147,7 +147,7 @@ class ModelWeights:
         parts = [np.asarray(v, np.float32) for v in arrays.values()]
         data = np.concatenate([p.reshape(-1) for p in parts]) if parts else np.zeros(0)
         msg = cls(sender, round, sample_count, architecture_id,
-                  [(k, p.shape) for k, p in zip(arrays, parts)], data)
+                  tuple(TensorSpec(k, p.shape) for k, p in zip(arrays, parts)), data)
         return msg.sealed()
 
     def sealed(self) -> ModelWeights:

@@ -10,7 +10,7 @@ class OnceLogger:
     later ones are counted (see .counts) and logged at debug level, so a flood of bad
     messages cannot flood the log."""
 
-    def __init__(self, logger):
+    def __init__(self, logger) -> None:
         self.logger = logger
         self.counts: Counter[str] = Counter()
 

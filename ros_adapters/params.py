@@ -40,6 +40,7 @@ def validate_on_set(node, check: Callable[[dict], str | None] | None = None,
     def on_set(params) -> SetParametersResult:
         changes = {p.name: p.value for p in params if p.name not in _RCLPY_PARAMS}
         fixed = [name for name in changes if name not in runtime]
+        reason: str | None
         if fixed:
             reason = f"{', '.join(fixed)}: read at start-up only (restart the node to change)"
         else:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -201,7 +202,7 @@ _SCALARS = ("warehouse_id", "max_speed_mps", "rate_storage_per_min", "rate_retri
             "slot_s", "episode_slots", "service_model", "seed")
 
 
-def typed_param(params: dict, key: str, default):
+def typed_param(params: Mapping, key: str, default):
     """params[key] converted to the type of default, or ConfigError naming key and value."""
     if key not in params:
         return default
@@ -235,11 +236,11 @@ def check(cfg: WarehouseConfig) -> WarehouseConfig:
     for t in cfg.fleet:
         if t not in cfg.robot_types or t not in ROBOT_TYPES:
             bad("fleet.types", t, f"unknown robot type (known: {', '.join(ROBOT_TYPES)})")
-    for t in cfg.robot_types.values():
-        if not (math.isfinite(t.speed_factor) and t.speed_factor > 0):
-            bad(f"robot_types.{t.name}.speed_factor", t.speed_factor, "must be > 0")
-        if not (math.isfinite(t.pick_place_s) and t.pick_place_s >= 0):
-            bad(f"robot_types.{t.name}.pick_place_s", t.pick_place_s, "must be >= 0")
+    for rt in cfg.robot_types.values():
+        if not (math.isfinite(rt.speed_factor) and rt.speed_factor > 0):
+            bad(f"robot_types.{rt.name}.speed_factor", rt.speed_factor, "must be > 0")
+        if not (math.isfinite(rt.pick_place_s) and rt.pick_place_s >= 0):
+            bad(f"robot_types.{rt.name}.pick_place_s", rt.pick_place_s, "must be >= 0")
     for k in ("rate_storage_per_min", "rate_retrieval_per_min"):
         v = getattr(cfg, k)
         if not (math.isfinite(v) and v >= 0):

@@ -164,7 +164,8 @@ class BatchEngine:
         self.last_events = events
         return StepResult(d, queue_after, completed, arrivals, events)
 
-    def _arrive(self, start_s: float):
+    def _arrive(self, start_s: float) -> tuple[np.ndarray, _ArrivalFields]:
+        """(N, 2) arrival counts, and the new tasks' env, task, kind, row, col, arrival_s."""
         counts = self.rng.poisson(self.rate * self.slot_s)  # (N, 2)
         total = int(counts.sum())
         env = np.repeat(np.repeat(np.arange(self.n), 2), counts.ravel())
@@ -182,6 +183,10 @@ class BatchEngine:
         self.next_task_id += per_env
         return counts, (env, task, kind, row.astype(np.int16), col.astype(np.int16),
                         start_s + offset)
+
+
+_ArrivalFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""the arrival_* fields of :class:`Events`, in order"""
 
 
 def _no_events() -> Events:

@@ -32,7 +32,7 @@ NODE_DEFAULTS = {"lockstep": True, "lockstep_timeout_s": 2.0, "realtime_speedup"
 
 
 class SimWarehouse(Node):
-    def __init__(self):
+    def __init__(self) -> None:
         super().__init__("sim_warehouse")
         self.cfg = warehouse_config(self)
         self.opts = declare(self, NODE_DEFAULTS)

@@ -59,10 +59,10 @@ class TaskQueues:
     def _alloc(self, capacity: int):
         self.capacity = capacity
         shape = (self.n, 2, capacity)
-        self.task_id = np.zeros(shape, np.int64)
-        self.row = np.zeros(shape, np.int16)
-        self.col = np.zeros(shape, np.int16)
-        self.arrival_s = np.zeros(shape, np.float64)
+        self.task_id: np.ndarray = np.zeros(shape, np.int64)
+        self.row: np.ndarray = np.zeros(shape, np.int16)
+        self.col: np.ndarray = np.zeros(shape, np.int16)
+        self.arrival_s: np.ndarray = np.zeros(shape, np.float64)
 
     @property
     def length(self) -> np.ndarray:
@@ -129,10 +129,10 @@ class TaskQueues:
         rank = np.zeros(want.shape, np.int64)  # 0-based rank among robots asking the same kind
         granted = np.zeros(want.shape, bool)
         length = self.length
-        for q, kind in enumerate((STORAGE, RETRIEVAL)):
-            is_kind = want == kind
+        for i, k in enumerate((STORAGE, RETRIEVAL)):
+            is_kind = want == k
             r = np.cumsum(is_kind, axis=1) - 1
-            ok = is_kind & (r < length[:, q : q + 1])
+            ok = is_kind & (r < length[:, i : i + 1])
             rank = np.where(ok, r, rank)
             granted |= ok
         kind = np.where(granted, want, IDLE)

@@ -35,9 +35,10 @@ import itertools
 import math
 from collections.abc import Sequence
 from functools import lru_cache
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .config import Layout, WarehouseConfig
 from .layout import (
@@ -201,14 +202,14 @@ def erlang_c_lq(lam: float, mu: float, k: int) -> float:
 
 
 # Paper eqs 7-8 -----------------------------------------------------------------------
-def _ordered(mus: Sequence[float], order: str) -> np.ndarray:
+def _ordered(mus: ArrayLike, order: str) -> np.ndarray:
     if order not in ORDERS:
         raise ValueError(f"order {order!r}: expected one of {', '.join(ORDERS)}")
     m = np.sort(np.asarray(mus, dtype=float))
     return m[::-1] if order == "fastest_first" else m
 
 
-def p0_eq8(lam: float, mus: Sequence[float], order: str = "fastest_first") -> float:
+def p0_eq8(lam: float, mus: ArrayLike, order: str = "fastest_first") -> float:
     """Paper eq 8, as written, with the rates sorted fastest first (or slowest first):
 
       p0 = [1 + sum_{k=1}^{K-1} lam^k / prod_{j=1}^k M_j + lam^K / ((1 - rho) prod_{k=1}^K M_k)]^-1
@@ -232,7 +233,7 @@ def p0_eq8(lam: float, mus: Sequence[float], order: str = "fastest_first") -> fl
     return 1.0 / total
 
 
-def queue_bound_eq7(lam: float, mus: Sequence[float], order: str = "fastest_first") -> float:
+def queue_bound_eq7(lam: float, mus: ArrayLike, order: str = "fastest_first") -> float:
     """Paper eq 7, as written: E[Q] = p0 mu^K / prod_{k=1}^K M_k * rho^(K+1) / (1 - rho)^2.
 
     With the rates sorted fastest first (the default) this is the exact mean waiting queue
@@ -311,7 +312,7 @@ def _stationary(gen: np.ndarray) -> np.ndarray:
 
 
 # Eq 1 and the pooled bound ----------------------------------------------------------
-def lee_longton_lq(lam: float, mus: Sequence[float], scv: float) -> float:
+def lee_longton_lq(lam: float, mus: ArrayLike, scv: float) -> float:
     """Eq 1 (Lee and Longton) with a rate-matched homogeneous M/M/K.
 
     Lq(M/G/K) ~ (C^2 + 1) / 2 * Lq(M/M/K), the M/M/K having K servers of rate mu / K
@@ -329,7 +330,7 @@ class PooledBound(NamedTuple):
     """implied lower bound on the fleet's waiting queue"""
 
 
-def pooled_lower_bound(lam: float, mus: Sequence[float], scv: float) -> PooledBound:
+def pooled_lower_bound(lam: float, mus: ArrayLike, scv: float) -> PooledBound:
     """Pooled single server of rate mu = sum mu_k: lower bounds on tasks in system and waiting.
 
     Pollaczek-Khinchine for that M/G/1 with the fleet's C^2:
@@ -419,7 +420,7 @@ def warehouse_analysis(cfg: WarehouseConfig) -> dict:
     fleet = np.array(cfg.fleet)
     means = {m: service_means_s(cfg, m) for m in SERVICE_MEAN_MODELS}
     scvs = service_scvs(cfg)
-    types = []
+    types: list[dict[str, Any]] = []
     for t in kinds:
         k = int(np.flatnonzero(fleet == t)[0])
         types.append({

@@ -99,6 +99,7 @@ class WarehouseEnv(gym.Env):
         return obs[0], float(rewards[0]), False, truncated, out
 
     def _env_mask(self) -> np.ndarray:
+        assert self._env is not None, "reset() first"
         return action_mask(self._env.engine.view())[0]
 
     def action_masks(self) -> np.ndarray:
@@ -122,7 +123,10 @@ class GymVecEnv:
         self.num_envs = len(envs)
         self.nvec = _nvec(envs[0].action_space)
         self.discrete = isinstance(envs[0].action_space, gym.spaces.Discrete)
-        self.obs_dim = int(np.prod(envs[0].observation_space.shape))
+        shape = envs[0].observation_space.shape
+        if shape is None:
+            raise ValueError(f"observation space {envs[0].observation_space}: it has no shape")
+        self.obs_dim = int(np.prod(shape))
         self.seed = seed
         width = max(self.nvec)
         self._full = np.zeros((len(self.nvec), width), bool)

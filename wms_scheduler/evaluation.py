@@ -161,7 +161,7 @@ def evaluate(configs: Sequence[WarehouseConfig], policies: Policy | Sequence[Pol
     groups: dict[tuple, list[int]] = {}
     for i, cfg in enumerate(configs):
         groups.setdefault(_group_key(cfg), []).append(i)
-    results: list[Evaluation | None] = [None] * len(configs)
+    results: dict[int, Evaluation] = {}       # configuration index -> its evaluation
     for g, members in enumerate(groups.values()):
         engine_seed = evaluation_seed(seed, g)
         batch = [configs[i] for i in members for _ in range(episodes)]
@@ -185,7 +185,7 @@ def evaluate(configs: Sequence[WarehouseConfig], policies: Policy | Sequence[Pol
             estimates = {k: Estimate(*mean_ci(v, confidence)) for k, v in samples.items()}
             results[i] = Evaluation(configs[i], episodes, summary.slots, engine_seed,
                                     rho_of(configs[i]), estimates, samples)
-    return results
+    return [results[i] for i in range(len(configs))]
 
 
 # Policies by name --------------------------------------------------------------------
@@ -213,12 +213,12 @@ def resolve_policies(spec: str, configs: Sequence[WarehouseConfig], seed: int = 
     """
     configs = list(configs)
     if spec in HEURISTICS:
-        made: dict[object, Policy] = {}   # one object per layout: one call per slot
+        per_layout: dict[object, Policy] = {}   # one object per layout: one call per slot
         for c in configs:
-            if c.layout not in made:
-                made[c.layout] = make_policy(spec, c.layout, evaluation_seed(seed))
+            if c.layout not in per_layout:
+                per_layout[c.layout] = make_policy(spec, c.layout, evaluation_seed(seed))
         source = PolicySource("heuristic", spec, None)
-        return [made[c.layout] for c in configs], [source] * len(configs)
+        return [per_layout[c.layout] for c in configs], [source] * len(configs)
     path = Path(spec)
     if path.is_dir():
         files = [path / c.name / "checkpoint.pt" for c in configs]

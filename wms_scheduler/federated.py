@@ -105,6 +105,7 @@ class FederatedTrainer:
         if result.global_weights is not None:
             arrays = result.global_weights.arrays()
             for m, rounds in self.rounds.items():
+                assert rounds.sync is not None  # every warehouse synced in the loop above
                 if rounds.sync.takes(result.global_weights.round):
                     load_weights(self.learners[m].agent, arrays)
         return result

@@ -51,6 +51,8 @@ class ActorCritic(nn.Module):
     action dimension, broadcast against the mask) and `width` (choices per dimension,
     padded to the widest), and says what fits it."""
 
+    policy: nn.Module
+    value: nn.Module
     width: int
     valid: torch.Tensor
 

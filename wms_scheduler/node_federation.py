@@ -105,8 +105,10 @@ class FedLink:
             self.node.get_logger().info(f"starts from global model version {self.loaded_version}")
 
     def load_latest(self) -> None:
-        load_weights(self.agent, self.latest.arrays())
-        self.loaded_version = self.latest.round
+        latest = self.latest  # read once: on_global may replace it meanwhile
+        assert latest is not None
+        load_weights(self.agent, latest.arrays())
+        self.loaded_version = latest.round
 
     def after_update(self) -> None:
         """Called after each local PPO update; meets the barrier after Omega of them."""

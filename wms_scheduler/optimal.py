@@ -272,7 +272,7 @@ def window_mean(mdp: SlotMDP, start: np.ndarray, warmup: int, slots: int) -> flo
     for t in range(slots):
         after = np.bincount(post, weights=pi, minlength=mdp.n_states)   # post-decision law
         if t >= warmup:
-            total += after @ mdp.q_of
+            total += float(after @ mdp.q_of)
         pi = (mdp.T_A.T @ after.reshape(mdp.nq, mdp.n_masks) @ mdp.T_B).ravel()
     return total / (slots - warmup)
 

@@ -220,12 +220,14 @@ class PPO:
         """The outcome of the last act(), kept for update(): the raw reward, the running
         std of the discounted return and, at a truncation (time limit) with final_obs
         given, the value of the final observation."""
+        if self._pending is None:
+            raise RuntimeError("record() needs an act(..., learn=True) before it")
         x, m, action, logp, value = self._pending
         self._pending = None
         truncated = np.asarray(truncated, bool) & ~np.asarray(terminated, bool)
         ended = np.asarray(terminated, bool) | truncated
         reward = np.array(reward, np.float64)   # a copy: the caller may reuse its array
-        return_std = 1.0
+        return_std: float | np.ndarray = 1.0
         if self.config.norm_reward:
             if self.returns is None:
                 self.returns = np.zeros(len(reward))

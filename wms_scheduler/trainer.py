@@ -56,12 +56,12 @@ class WarehouseLearner:
     config: WarehouseConfig
     agent: PPO
     env: WarehouseVecEnv
-    obs: np.ndarray = None
-    mask: np.ndarray = None
+    obs: np.ndarray | None = None
+    mask: np.ndarray | None = None
     episodes: int = 0
     log: list[EpisodeLog] = field(default_factory=list)
-    _reward_sum: np.ndarray = None
-    _queue_sum: np.ndarray = None
+    _reward_sum: np.ndarray | None = None
+    _queue_sum: np.ndarray | None = None
 
     @classmethod
     def create(cls, cfg: WarehouseConfig, envs: int, seed: int, ppo: PPOConfig,
@@ -77,6 +77,8 @@ class WarehouseLearner:
 
     def rollout_and_update(self) -> dict:
         """Collect one rollout (rollout_steps per copy) and update the agent."""
+        assert self.obs is not None and self._reward_sum is not None \
+            and self._queue_sum is not None, "a learner from create() or load()"
         while not self.agent.ready:
             action = self.agent.act(self.obs, self.mask)
             self.obs, self.mask, r, term, trunc, info = self.env.step(action)
@@ -115,7 +117,7 @@ class WarehouseLearner:
         return learner
 
 
-def load_checkpoint(path: Path) -> dict:
+def load_checkpoint(path: str | Path) -> dict:
     """Read a checkpoint file; ValueError with the reason if it is missing or not one."""
     path = Path(path)
     if not path.is_file():
@@ -129,7 +131,7 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
-def load_agent_for(path: Path, cfg: WarehouseConfig) -> tuple[PPO, str]:
+def load_agent_for(path: str | Path, cfg: WarehouseConfig) -> tuple[PPO, str]:
     """The agent of a checkpoint and its observation name, checked to fit cfg's fleet;
     ValueError with one line if the file is missing, damaged or of another shape."""
     agent, state = load_agent(path)
@@ -142,7 +144,7 @@ def load_agent_for(path: Path, cfg: WarehouseConfig) -> tuple[PPO, str]:
     return agent, observation
 
 
-def load_agent(path: Path) -> tuple[PPO, dict]:
+def load_agent(path: str | Path) -> tuple[PPO, dict]:
     """The agent of a checkpoint, and the rest of the checkpoint (config, observation)."""
     state = load_checkpoint(path)
     try:
