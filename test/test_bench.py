@@ -20,6 +20,8 @@ MODELS = ("route", "exponential")
 TRAINERS = ("ours_batched", "ours_gym", "sb3_maskable", "sb3_ppo")
 
 
+# One ./wms bench --quick feeds the tests of its JSON, marked ros: its ros and fed sections
+# start ROS graphs.
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("bench") / "bench.json"
@@ -36,6 +38,7 @@ def _positive(x, what: str) -> None:
     assert math.isfinite(x) and x > 0, (what, x)
 
 
+@pytest.mark.ros
 def test_machine_facts(quick):
     assert quick["quick"] is True and quick["sections"] == ["engine", "ros", "peers", "ppo",
                                                             "fed"]
@@ -48,6 +51,7 @@ def test_machine_facts(quick):
     assert m["packages"]["stable-baselines3"] == m["packages"]["sb3-contrib"] == "2.9.2"
 
 
+@pytest.mark.ros
 def test_engine_section(quick):
     e = quick["engine"]
     assert e["params"]["policy"] == "fcfs_fastest" and e["params"]["preset"] == "paper"
@@ -58,9 +62,15 @@ def test_engine_section(quick):
                     "peak_traced_bytes"):
             _positive(r[key], f"engine N={n} {key}")
         assert r["env_slots_per_s"] == pytest.approx(n * r["slots_per_s"])
-        assert r["maxrss_delta_bytes"] >= 0 and "tracemalloc" in r["peak_traced_method"]
+        assert "tracemalloc" in r["peak_traced_method"]
+        # a change of a high-water mark (never negative by construction): check its unit,
+        # ru_maxrss's KiB turned into bytes, and that it fits in the machine
+        delta = r["maxrss_delta_bytes"]
+        assert isinstance(delta, int) and delta % 1024 == 0, delta
+        assert delta < quick["machine"]["memory_total_bytes"]
 
 
+@pytest.mark.ros
 def test_ros_section(quick):
     r = quick["ros"]
     assert r["params"]["nodes"] == ["sim_warehouse", "wms_scheduler"]
@@ -73,6 +83,7 @@ def test_ros_section(quick):
 
 
 @pytest.mark.parametrize("model", MODELS)
+@pytest.mark.ros
 def test_peers_section(quick, model):
     p = quick["peers"][model]
     params = p["params"]
@@ -96,6 +107,7 @@ def test_peers_section(quick, model):
 
 
 @pytest.mark.parametrize("model", MODELS)
+@pytest.mark.ros
 def test_the_three_simulators_agree(quick, model):
     """The same model in three simulators: their mean queues agree within their 95% CIs.
 
@@ -149,6 +161,7 @@ class _Draw:
         return self.u
 
 
+@pytest.mark.ros
 def test_ppo_section(quick):
     p = quick["ppo"]
     params = p["params"]
@@ -165,7 +178,9 @@ def test_ppo_section(quick):
             _positive(r[key], f"ppo {name} {key}")
         assert r["peak_rss_bytes"] >= r["rss_before_training_bytes"]
         split = r["time_split_s"]
-        assert split["env"] > 0 and split["update"] > 0 and split["rollout_other"] >= 0
+        # rollout_other = wall - env - update: acting (a forward pass per step) takes time,
+        # so it is positive unless the parts' timers overlap
+        assert split["env"] > 0 and split["update"] > 0 and split["rollout_other"] > 0
         assert split["env"] < r["wall_s"] and split["update"] < r["wall_s"]
         q = r["eval_mean_queue"]
         assert q["mean"] >= 0 and math.isfinite(q["ci95_half"])
@@ -190,12 +205,13 @@ def test_learning_verdict():
     assert learning_verdict({"mean": -0.2, "ci95_half": float("nan")}) == "unknown"
 
 
+@pytest.mark.slow
 def test_sb3_gets_our_network_and_objective():
     """The SB3 peers are built with our Table I network: the same parameter shapes, layer
     by layer, and the hyperparameters mapped so that the loss is the same."""
-    from wms_tools.cli.bench import ensure_requirements
-
-    ensure_requirements()  # SB3 comes with the bench, not with requirements.txt
+    # SB3 comes with the set-up group "bench", not with requirements.txt; ./wms test sets
+    # it up before the tests run, and a test never installs anything itself
+    assert workspace.group_ready("bench"), "set up the bench's peers: ./wms setup --with bench"
     import torch
     from sb3_contrib import MaskablePPO
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -232,6 +248,7 @@ def _shapes(*modules) -> list[tuple[int, ...]]:
     return [tuple(p.shape) for m in modules for p in m.parameters()]
 
 
+@pytest.mark.ros
 def test_fed_section(quick):
     """Shape and invariants of the federation bench: every round aggregated every selected
     update and reached every client; bytes add up; no time is asserted."""
@@ -256,7 +273,8 @@ def test_fed_section(quick):
             assert r["selected"] == r["aggregated_updates"] == p["m_bar"], (what, r["round"])
             _positive(r["latency_s"], f"{what} latency")
             assert 0 < r["first_client_s"] <= r["latency_s"]
-            assert r["client_check_cpu_s"] > 0 and r["publish_spread_s"] >= 0
+            # M-bar >= 3 updates published one after another: the spread is an increase
+            assert r["client_check_cpu_s"] > 0 and r["publish_spread_s"] > 0
             assert len(r["update_bytes"]) == p["m_bar"]
             # serialized: the data plus the header, strings, tensor specs and signature
             assert all(b > d for b, d in zip(r["update_bytes"], r["update_data_bytes"]))
@@ -275,7 +293,11 @@ def test_fed_section(quick):
         _positive(s["wall_s_per_round"], f"{what} server wall")
         _positive(s["cpu_s_per_round_schedstat"], f"{what} server cpu (schedstat)")
         _positive(s["cpu_s_startup"], f"{what} server start-up cpu")
-        assert s["cpu_s_per_round"] >= 0 and s["clk_tck"] > 0
+        # utime + stime is the threads' time on CPU that schedstat has in ns, truncated to
+        # ticks: over the window (rounds x per round) both agree within a few ticks
+        assert s["clk_tck"] > 0
+        assert abs(s["cpu_s_per_round"] - s["cpu_s_per_round_schedstat"]) * p["rounds"] <= \
+            4 / s["clk_tck"], (s["cpu_s_per_round"], s["cpu_s_per_round_schedstat"])
         # no more CPU than the machine's cores can give in the window
         assert s["cpu_utilisation"] <= 1.1 * quick["machine"]["cpu_count"]
         assert n["refused_globals"] == []
@@ -308,12 +330,14 @@ def test_fed_helpers():
     (["--fed-networks", "30"], "--fed-networks"),
     (["--fed-rounds", "0"], "--fed-rounds"),
 ])
+@pytest.mark.slow
 def test_bad_fed_usage_exits_2(args, key):
     run = subprocess.run([str(ROOT / "wms"), "bench", "--only", "fed", *args], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and key in run.stderr, run.stderr
 
 
+@pytest.mark.slow
 def test_bad_usage_exits_2():
     run = subprocess.run([str(ROOT / "wms"), "bench", "--replications", "1"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)

@@ -205,6 +205,7 @@ MMK_CASES = [
 
 
 @pytest.mark.parametrize("k,rho,n,slots,warmup,resolution", MMK_CASES)
+@pytest.mark.slow
 def test_mmk_waiting_queue_matches_erlang_c(k, rho, n, slots, warmup, resolution):
     # Erlang C: a = lam E[X], rho = a / K, B(0) = 1, B(j) = a B(j-1) / (j + a B(j-1)),
     # C = B(K) / (1 - rho (1 - B(K))), Lq = C rho / (1 - rho).
@@ -241,6 +242,7 @@ def test_mmk_waiting_queue_matches_erlang_c(k, rho, n, slots, warmup, resolution
 
 
 # Heterogeneous fleet vs the exact CTMC ----------------------------------------------------
+@pytest.mark.slow
 def test_hetero_waiting_queue_matches_the_exact_ctmc_under_fcfs_fastest():
     # 2 AGVs (speed factor 1) and 4 slow cobots (speed factor 0.25 here) at 3.533 m/s:
     # E[X] = 141.325 m / v = 40.0 s and 160.0 s, fleet listed fastest first, rho = 0.6.

@@ -160,6 +160,7 @@ def _cli(capsys, *argv):
     return rc, out, err
 
 
+@pytest.mark.slow
 def test_checkpoint_round_trip_through_the_command(tmp_path, capsys):
     ckpt = _checkpoint(tmp_path / "warehouse_1" / "checkpoint.pt", W1)
     _checkpoint(tmp_path / "warehouse_2" / "checkpoint.pt", W2)

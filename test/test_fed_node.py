@@ -148,6 +148,7 @@ def test_conversion_round_trips_keep_every_field_and_the_digest(tmp_path):
 
 
 # (2) FedAvg over ROS -----------------------------------------------------------------
+@pytest.mark.ros
 def test_server_publishes_the_common_init_then_the_exact_mean_signed(tmp_path):
     keys = tmp_path / "keys"
     create_keys(keys, ["warehouse_1", "warehouse_2", "fed_server"], force=False)
@@ -192,6 +193,7 @@ def test_server_publishes_the_common_init_then_the_exact_mean_signed(tmp_path):
 
 
 # (3) refusals over ROS ---------------------------------------------------------------
+@pytest.mark.ros
 def test_bad_updates_are_refused_counted_and_leave_the_global_alone(tmp_path):
     keys = tmp_path / "keys"
     create_keys(keys, ["warehouse_1", "warehouse_2", "warehouse_3", "fed_server"], False)
@@ -254,6 +256,7 @@ def test_bad_updates_are_refused_counted_and_leave_the_global_alone(tmp_path):
 
 
 # (4) a warehouse that stops answering -------------------------------------------------
+@pytest.mark.ros
 def test_deadline_drops_a_straggler_and_its_next_answer_readmits_it(tmp_path):
     a1, a2 = agent(11), agent(12)
     env = graph_env()
@@ -288,6 +291,7 @@ def test_deadline_drops_a_straggler_and_its_next_answer_readmits_it(tmp_path):
 
 
 # (5) SIGKILL and restart from the checkpoint -----------------------------------------
+@pytest.mark.ros
 def test_sigkilled_server_resumes_at_the_same_round_from_its_checkpoint(tmp_path):
     a1, a2 = agent(11), agent(12)
     ckpt = tmp_path / "ckpt" / "fed.npz"
@@ -336,6 +340,7 @@ def test_sigkilled_server_resumes_at_the_same_round_from_its_checkpoint(tmp_path
     ({"warehouses": 3}, "warehouses: 3: expected a non-empty list"),
     ({"keys_dir": "/nonexistent"}, "keys_dir: /nonexistent/fed_server.key"),
 ])
+@pytest.mark.ros
 def test_bad_parameter_exits_2_with_one_line(params, key):
     p = subprocess.run(server(**params), env=graph_env(), capture_output=True, text=True,
                        timeout=60)
@@ -344,6 +349,7 @@ def test_bad_parameter_exits_2_with_one_line(params, key):
     assert len(lines) == 1 and lines[0].startswith("fed_server: ") and key in lines[0], p.stderr
 
 
+@pytest.mark.ros
 def test_a_parameter_change_at_run_time_is_refused_with_a_reason(tmp_path):
     env = graph_env()
     with probe_node(env) as (node, executor):
@@ -357,6 +363,7 @@ def test_a_parameter_change_at_run_time_is_refused_with_a_reason(tmp_path):
     assert result.reason.startswith("fed.deadline_s: read at start-up only")
 
 
+@pytest.mark.ros
 def test_bad_checkpoint_exits_2(tmp_path):
     bad = tmp_path / "fed.npz"
     bad.write_bytes(b"not a checkpoint")

@@ -7,6 +7,7 @@ from __future__ import annotations
 import subprocess
 
 import numpy as np
+import pytest
 from graph_util import graph_env
 from mcap_ros2.reader import read_ros2_messages
 
@@ -18,6 +19,9 @@ from wms_tools.launch import workspace
 
 ROUNDS = 2
 SLOTS = 256 * ROUNDS + 10   # updates (and rounds) at slots 256 and 512
+
+# ./wms launch of a federated graph, recorded
+pytestmark = pytest.mark.ros
 
 
 def _weights(msg) -> ModelWeights:

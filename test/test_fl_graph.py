@@ -4,6 +4,7 @@ global models of the in-process federated trainer with the same seeds."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from graph_util import graph_env, node_command, probe_node, spin_until, start, stop
 
@@ -18,6 +19,9 @@ from wms_scheduler.trainer import WarehouseLearner
 WAREHOUSES = (1, 2)
 ROLLOUT, ROUNDS = 32, 3
 PPO_PARAMS = {"ppo__rollout_steps": ROLLOUT, "ppo__update_epochs": 2}
+
+# every test starts a federated graph of nodes
+pytestmark = pytest.mark.ros
 
 
 def _keys(directory):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 from collections import Counter
 
+import pytest
 import yaml
 from graph_util import ROOT, graph_env
 from mcap.reader import make_reader
@@ -13,6 +14,7 @@ from mcap_ros2.reader import read_ros2_messages
 SLOTS = 120
 
 
+@pytest.mark.ros
 def test_launch_paper_records_every_topic(tmp_path):
     env = graph_env()
     p = subprocess.run([str(ROOT / "wms"), "launch", "paper", "--slots", str(SLOTS), "--out",
@@ -40,6 +42,7 @@ def test_launch_paper_records_every_topic(tmp_path):
     assert "warehouse_2_sim_warehouse.log" in logs and "recorder.log" in logs
 
 
+@pytest.mark.ros
 def test_launch_exits_nonzero_when_a_node_dies(tmp_path):
     graph = tmp_path / "graph.yaml"
     graph.write_text(yaml.safe_dump({"nodes": [
@@ -56,6 +59,7 @@ def test_launch_exits_nonzero_when_a_node_dies(tmp_path):
     assert "slot_s: -5.0" in (tmp_path / "logs" / "warehouse_1_sim_warehouse.log").read_text()
 
 
+@pytest.mark.slow
 def test_bad_preset_is_a_one_line_error():
     p = subprocess.run([str(ROOT / "wms"), "launch", "no_such_preset"], env=graph_env(),
                        capture_output=True, text=True, timeout=60)

@@ -31,6 +31,9 @@ UPDATES = 3
 SLOTS = ROLLOUT * UPDATES + 1   # the report of slot 32 u closes the u-th rollout
 PPO_PARAMS = {"ppo__rollout_steps": ROLLOUT, "ppo__update_epochs": 2}
 
+# every test starts WMS node processes
+pytestmark = pytest.mark.ros
+
 
 def _learn_in_process() -> tuple[WarehouseLearner, list[float]]:
     """The trainer with one parallel warehouse: seed 0 gives the engine seed

@@ -26,6 +26,9 @@ from wms_scheduler.runner import run_policy
 
 SLOTS = 300
 
+# every test starts sim / WMS node processes
+pytestmark = pytest.mark.ros
+
 
 @pytest.mark.parametrize("policy", ["random", "nearest"])
 def test_ros_graph_gives_the_in_process_trajectory(tmp_path, policy):

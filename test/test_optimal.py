@@ -167,6 +167,7 @@ def _trace(cfg, mdp, policy, copies: int, slots: int, seed: int):
     return tuple(np.array(x) for x in zip(*out))
 
 
+@pytest.mark.slow
 def test_the_engine_moves_as_the_kernel_says(small):
     # One chi-square over every (state, start mask) seen 2000 times or more in 820k engine
     # slots: next-state counts against the kernel's row. It tells robots 3% slower apart
@@ -198,6 +199,7 @@ def test_the_engine_moves_as_the_kernel_says(small):
     assert stats.chi2.sf(statistic, dof) > 1e-3, (statistic, dof)
 
 
+@pytest.mark.slow
 def test_a_heuristic_on_the_chain_matches_a_long_simulation_of_its_own_code(small):
     cfg, mdp, _, _ = small
     exact = opt.evaluate(mdp, opt.heuristic_start(mdp, "fcfs_fastest"))
@@ -254,6 +256,7 @@ def test_bad_input_is_refused_with_a_reason():
 
 
 # ./wms optimal -------------------------------------------------------------------------
+@pytest.mark.slow
 def test_the_command_reports_the_optimum_and_the_heuristics(small, capsys):
     _, mdp, _, best = small
     assert cmd_optimal.main(["--json"]) == 0
@@ -287,6 +290,7 @@ PPO_ENVS, PPO_UPDATES, PPO = opt.SMALL_PPO_ENVS, opt.SMALL_PPO_UPDATES, opt.SMAL
 EVAL_COPIES, EVAL_SLOTS, EVAL_WARMUP = 1024, 1800, 300
 
 
+@pytest.mark.slow
 def test_ppo_comes_within_5_percent_of_the_optimal_average_queue(small):
     cfg, mdp, sol, best = small
     torch.set_num_threads(1)

@@ -225,6 +225,7 @@ def _wasted(cfg: WarehouseConfig, act, slots: int = 100, seed: int = 7) -> float
     return wasted / chances
 
 
+@pytest.mark.slow
 def test_the_per_robot_agent_learns_to_dispatch():
     # a small busy warehouse (rho 0.83): many chances to dispatch per update. The discount
     # is shorter than Table I's: at 0.995 the gain of dispatching one slot earlier drowns

@@ -85,6 +85,7 @@ class MatchTheSign(gym.Env):
 
 
 @pytest.mark.parametrize("dims", [1, 3])
+@pytest.mark.slow
 def test_the_agent_learns_any_gymnasium_env_with_discrete_actions(dims):
     env = GymVecEnv([MatchTheSign(dims) for _ in range(8)], seed=0)
     cfg = PPOConfig(rollout_steps=32, minibatch_size=64, learning_rate=3e-3, ent_coef=0.0,

@@ -332,6 +332,7 @@ def _read(path: Path):
 
 
 @pytest.mark.parametrize("stopped_by", ["sigterm", "sigint"])
+@pytest.mark.ros
 def test_recording_reads_back_with_third_party_readers(recordings, stopped_by):
     header, summary, decoded, metadata = _read(recordings[stopped_by])
     assert header.profile == "ros2"
@@ -387,12 +388,14 @@ def test_recording_reads_back_with_third_party_readers(recordings, stopped_by):
     assert listed[WEIGHTS]["topic_metadata"]["type"] == TYPES[WEIGHTS]
 
 
+@pytest.mark.ros
 def test_both_recorders_got_the_same_bytes(recordings):
     data = {k: [(t, m.data) for t, m, _d in _read(p)[2]] for k, p in recordings.items()}
     key = lambda pair: pair[0]  # noqa: E731  (order within a topic is what must agree)
     assert sorted(data["sigterm"], key=key) == sorted(data["sigint"], key=key)
 
 
+@pytest.mark.ros
 def test_replay_republishes_the_same_bytes(recordings, tmp_path):
     env = _env(DOMAIN + 1)
     total = N_REPORTS + N_QUEUE + 1
@@ -414,6 +417,7 @@ def test_replay_republishes_the_same_bytes(recordings, tmp_path):
         assert [h for t, h in got if t == topic] == [h for t, h in recorded if t == topic], topic
 
 
+@pytest.mark.slow
 def test_replay_of_a_bad_file_is_one_line_and_exit_2(tmp_path):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"not an mcap file")

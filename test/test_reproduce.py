@@ -12,6 +12,9 @@ import pytest
 from wms_tools.experiments import report
 from wms_tools.launch import workspace
 
+# one ./wms reproduce --quick (minutes) feeds every test
+pytestmark = pytest.mark.slow
+
 FIGURES = ("fig4_reward.png", "fig5_queue.png", "fig6_bounds.png", "fig7_fl_grid.png",
            "fig8_dl_grid.png")
 

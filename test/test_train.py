@@ -6,6 +6,8 @@ import csv
 import json
 import subprocess
 
+import pytest
+
 from sim_warehouse.config import load_preset
 from wms_scheduler.trainer import load_agent_for
 from wms_tools.cli import train as cmd_train
@@ -19,6 +21,7 @@ def _train(*args, timeout=300):
                           timeout=timeout)
 
 
+@pytest.mark.slow
 def test_train_writes_logs_checkpoints_and_a_plot_and_resumes(tmp_path):
     out = tmp_path / "run"
     run = _train("--episodes", "2", "--envs", "2", "--rollout-steps", "128", "--out", str(out))

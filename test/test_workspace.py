@@ -44,6 +44,7 @@ def wms(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedPr
     )
 
 
+@pytest.mark.slow
 def test_help_lists_every_subcommand():
     out = wms("--help", env=_bare_env())
     assert out.returncode == 0, out.stderr
@@ -57,6 +58,7 @@ def test_help_lists_every_subcommand():
 
 
 @pytest.mark.parametrize("argv", [[], ["no_such_command"], ["--no-such-option"]])
+@pytest.mark.slow
 def test_bad_usage_exits_2(argv):
     out = wms(*argv, env=_bare_env())
     assert out.returncode == 2
@@ -64,6 +66,7 @@ def test_bad_usage_exits_2(argv):
 
 
 @pytest.mark.parametrize("command", sorted(COMMANDS))
+@pytest.mark.slow
 def test_subcommand_help(command):
     """Every command answers --help with its argparse usage."""
     out = wms(command, "--help")
@@ -71,6 +74,7 @@ def test_subcommand_help(command):
     assert out.stdout.startswith(f"usage: wms {command}"), out.stdout
 
 
+@pytest.mark.slow
 def test_run_missing_executable_one_line_listing_the_others():
     out = wms("run", "fed_wms", "no_such_exe", env=_bare_env())
     assert out.returncode == 2
@@ -81,6 +85,7 @@ def test_run_missing_executable_one_line_listing_the_others():
         assert name in lines[0]
 
 
+@pytest.mark.slow
 def test_run_missing_package():
     out = wms("run", "no_such_package", "x")
     assert out.returncode == 2
@@ -115,6 +120,7 @@ def test_shim_calls_the_function_and_returns_its_exit_code(tmp_path):
     assert out.stdout == "called ['a', '--b']\n"
 
 
+@pytest.mark.slow
 def test_run_passes_arguments_through_unchanged_in_the_runtime_env(tmp_path):
     """A fake package in an extra prefix: ./wms run finds it there and execs it with the
     arguments exactly as given and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST."""
@@ -152,6 +158,31 @@ def test_second_ensure_setup_has_nothing_to_do():
     with redirect_stderr(err):
         assert workspace.ensure_setup() == []
     assert err.getvalue() == ""
+
+
+def test_the_bench_group_is_a_stamped_step_of_the_setup():
+    """./wms test sets the group up before the tests run: asked for again, nothing runs."""
+    assert workspace.group_ready("bench"), "the suite runs after ./wms setup --with bench"
+    err = io.StringIO()
+    with redirect_stderr(err):
+        assert workspace.ensure_setup(groups=("bench",)) == []
+    assert err.getvalue() == ""
+    with pytest.raises(workspace.SetupError, match="no set-up group nope"):
+        workspace.ensure_setup(groups=("nope",))
+
+
+def test_the_groups_stamp_covers_its_requirements_and_the_constraints(tmp_path, monkeypatch):
+    """requirements.txt constrains the group's install, so a change of either redoes it."""
+    monkeypatch.setattr(workspace, "ROOT", tmp_path)
+    monkeypatch.setitem(workspace.GROUPS, "bench", tmp_path / "requirements-bench.txt")
+    (tmp_path / "requirements.txt").write_text("numpy==2.0.0\n")
+    (tmp_path / "requirements-bench.txt").write_text("simpy==4.1.2\n")
+    first = workspace._group_inputs("bench")
+    assert workspace._group_inputs("bench") == first
+    (tmp_path / "requirements.txt").write_text("numpy==2.0.1\n")
+    second = workspace._group_inputs("bench")
+    (tmp_path / "requirements-bench.txt").write_text("simpy==4.1.3\n")
+    assert len({first, second, workspace._group_inputs("bench")}) == 3
 
 
 def test_runtime_env_localhost_and_prefixes():

@@ -10,7 +10,7 @@ STDLIB ONLY here: the launcher reads COMMANDS with the system python before the 
 # them, and each wms_tools/cli/<name>.py uses its line as its argparse description.
 COMMANDS = {
     "setup": "set up the workspace (venv, wms_msgs, fed_wms executables) and say what is where",
-    "test": "run ruff, then pytest (default: -q test)",
+    "test": "ruff, import contract, mypy, then pytest (the full suite; --fast: no ROS, no slow)",
     "demo": "run the main job: the whole graph, briefly, with a readable summary",
     "run": "run an executable of a package, as `ros2 run` does",
     "launch": "start a graph from a preset or graph file",

@@ -53,6 +53,7 @@ import sys
 import tempfile
 import time
 import tracemalloc
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -62,21 +63,34 @@ from wms_tools.launch import workspace
 SECTIONS = ("engine", "ros", "peers", "ppo", "fed")
 REQUIREMENTS = workspace.ROOT / "requirements-bench.txt"
 
-# sizes: (full, quick)
-SIZES = {
-    "engine_slots": {1: (20000, 1000), 1024: (1000, 100)},
-    "engine_memory_slots": (200, 50),
-    "ros_slots": (5000, 500),
-    "peer_tasks": (200_000, 20_000),
-    "peer_replications": (128, 128),
-    "n1_slots": (3000, 300),
+@dataclass(frozen=True)
+class Sizes:
+    """How large each section's runs are: FULL by default, QUICK with --quick."""
+
+    engine_slots: dict[int, int]   # warehouses in the batch (N) -> timed slots
+    engine_memory_slots: int       # slots of the untimed tracemalloc run
+    ros_slots: int
+    peer_tasks: int                # tasks per simulator and model
+    peer_replications: int
+    n1_slots: int                  # peers: engine slots at N = 1, for serial_estimate_s
     # ppo: env steps = updates x 256 x envs (40960 full, 1024 quick)
-    "ppo_envs": (8, 4),
-    "ppo_updates": (20, 1),
-    "ppo_eval_warehouses": (32, 8),
-    "ppo_eval_slots": (720, 360),
-    "fed_rounds": (10, 3),
-}
+    ppo_envs: int
+    ppo_updates: int
+    ppo_eval_warehouses: int
+    ppo_eval_slots: int
+    fed_rounds: int                # measured rounds per network
+
+
+FULL = Sizes(engine_slots={1: 20000, 1024: 1000}, engine_memory_slots=200, ros_slots=5000,
+             peer_tasks=200_000, peer_replications=128, n1_slots=3000, ppo_envs=8,
+             ppo_updates=20, ppo_eval_warehouses=32, ppo_eval_slots=720, fed_rounds=10)
+QUICK = Sizes(engine_slots={1: 1000, 1024: 100}, engine_memory_slots=50, ros_slots=500,
+              peer_tasks=20_000, peer_replications=128, n1_slots=300, ppo_envs=4,
+              ppo_updates=1, ppo_eval_warehouses=8, ppo_eval_slots=360, fed_rounds=3)
+
+
+def sizes(quick: bool) -> Sizes:
+    return QUICK if quick else FULL
 
 
 # Requirements ------------------------------------------------------------------------
@@ -103,23 +117,20 @@ def _unmet(pins: dict[str, str]) -> list[str]:
 
 
 def ensure_requirements() -> None:
-    """pip install -r requirements-bench.txt into the running venv when a pin is unmet."""
+    """The set-up group "bench" (requirements-bench.txt, stamped like the rest of the
+    set-up; wms_tools/launch/workspace.py), then a check that every pin is met."""
+    try:
+        # -c requirements.txt inside: the project's pins (torch 2.13.0, a local CPU build)
+        # constrain the resolver, so a peer can never pull in another torch or numpy
+        if workspace.ensure_setup(groups=("bench",)):
+            importlib.invalidate_caches()  # installed into this running venv just now
+    except workspace.SetupError as e:
+        raise RuntimeError(str(e)) from e
+    # The stamp says what was installed; this says it is still there (a manual uninstall).
     unmet = _unmet(_pins())
-    if not unmet:
-        return
-    print(f"wms bench: installing {', '.join(unmet)} (requirements-bench.txt)", file=sys.stderr)
-    # -c requirements.txt: the project's pins (torch 2.13.0, a local CPU build) constrain
-    # the resolver, so a peer can never pull in another torch or numpy
-    cmd = [sys.executable, "-m", "pip", "install", "--no-input", "--progress-bar=off",
-           "-r", str(REQUIREMENTS), "-c", str(workspace.ROOT / "requirements.txt")]
-    # pip's output goes to stderr: stdout is the JSON
-    rc = subprocess.run(cmd, stdout=sys.stderr, stderr=sys.stderr, cwd=workspace.ROOT).returncode
-    if rc != 0:
-        raise RuntimeError(f"pip install -r requirements-bench.txt failed (exit {rc})")
-    importlib.invalidate_caches()
-    still = _unmet(_pins())
-    if still:
-        raise RuntimeError(f"after pip install, still unmet: {', '.join(still)}")
+    if unmet:
+        raise RuntimeError(f"requirements-bench.txt: unmet: {', '.join(unmet)} (stamped as "
+                           "installed: delete .venv/.wms-stamp-bench and run ./wms bench again)")
 
 
 # Machine -----------------------------------------------------------------------------
@@ -178,20 +189,20 @@ def _maxrss_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
 
 
-def bench_engine(quick: bool, seed: int) -> dict:
+def runner_speed_and_memory(quick: bool, seed: int) -> dict:
+    """The engine section: slots/s of the in-process runner at N = 1 and 1024, its memory."""
     from sim_warehouse.config import load_preset
     from wms_scheduler.policies import fcfs_fastest
     from wms_scheduler.runner import run_policy
 
     cfg = load_preset("paper")[0]
-    pick = 1 if quick else 0
+    size = sizes(quick)
     out = {"params": {"preset": "paper", "warehouse": cfg.name, "policy": "fcfs_fastest",
                       "slot_s": cfg.slot_s, "seed": seed,
                       "what": "wms_scheduler.runner.run_policy from empty warehouses: engine "
                               "step + view + action mask + policy + reward + statistics"},
            "runs": []}
-    for n, sizes in SIZES["engine_slots"].items():
-        slots = sizes[pick]
+    for n, slots in size.engine_slots.items():
         configs = [cfg] * n
         run_policy(configs, fcfs_fastest, 5, seed=seed)  # imports, caches
         rss0 = _maxrss_bytes()
@@ -199,7 +210,7 @@ def bench_engine(quick: bool, seed: int) -> dict:
         summary, _ = run_policy(configs, fcfs_fastest, slots, seed=seed)
         wall = time.perf_counter() - start
         rss1 = _maxrss_bytes()
-        mem_slots = min(slots, SIZES["engine_memory_slots"][pick])
+        mem_slots = min(slots, size.engine_memory_slots)
         tracemalloc.start()
         run_policy(configs, fcfs_fastest, mem_slots, seed=seed)
         _, peak = tracemalloc.get_traced_memory()
@@ -251,10 +262,11 @@ def default_domain_id() -> int:
     return 30 + os.getpid() % 60
 
 
-def bench_ros(quick: bool, domain_id: int, slots: int | None = None) -> dict:
+def lockstep_speed_over_ros(quick: bool, domain_id: int, slots: int | None = None) -> dict:
+    """The ros section: lockstep slots/s of one sim_warehouse and one wms_scheduler process."""
     from wms_tools.launch import graph
 
-    slots = slots or SIZES["ros_slots"][1 if quick else 0]
+    slots = slots or sizes(quick).ros_slots
     nodes = [n for n in graph.graph_from_preset("paper", slots=slots, record=None)
              if n.namespace == "/warehouse_1"]
     env = workspace.runtime_env()
@@ -293,20 +305,24 @@ def bench_ros(quick: bool, domain_id: int, slots: int | None = None) -> dict:
 
 
 # Peers -------------------------------------------------------------------------------
-def bench_peers(quick: bool, seed: int, tasks: int | None, replications: int | None) -> dict:
+def engine_vs_simpy_and_ciw(quick: bool, seed: int, tasks: int | None,
+                            replications: int | None) -> dict:
+    """The peers section: one M/G/K warehouse in our engine, SimPy and Ciw: wall times, mean
+    queues with 95% CIs, and whether they agree."""
     from sim_warehouse.config import load_preset
-    from wms_tools.bench import peers as bp
+    from wms_tools.bench import peers as peer_bench
 
-    pick = 1 if quick else 0
-    tasks = tasks or SIZES["peer_tasks"][pick]
-    reps = replications or SIZES["peer_replications"][pick]
+    size = sizes(quick)
+    tasks = tasks or size.peer_tasks
+    reps = replications or size.peer_replications
     cfg = load_preset("paper_heavy")[0]
     out = {"notes": {
         "model": "paper_heavy warehouse 1: M/G/K, non-idling FCFS, oldest task to the fastest "
                  "free robot; Ciw and SimPy model positions and routes exactly (see "
                  "wms_tools/bench/peers.py)",
-        "engine_slot": f"the engine runs with slot_s = {bp.PEER_SLOT_S} s, not 5 s: slotting "
-                       "adds up to a slot of waiting per task and of busy time per service",
+        "engine_slot": f"the engine runs with slot_s = {peer_bench.PEER_SLOT_S} s, not 5 s: "
+                       "slotting adds up to a slot of waiting per task and of busy time per "
+                       "service",
         "lq": "time-average number of tasks waiting (arrived, not yet in service) over "
               "[warmup, horizon] of each replication, from each task's (arrival, service "
               "start) interval; CI: Student t over independent replications; little_lq = "
@@ -318,35 +334,40 @@ def bench_peers(quick: bool, seed: int, tasks: int | None, replications: int | N
         "agree": "pairwise: the 95% CIs overlap (|a - b| <= half_a + half_b)",
         "time_ratio_vs_engine": "peer wall time / engine wall time (batched)",
     }}
-    for model in bp.MODELS:
-        setup = bp.setup_for_tasks(cfg, model, tasks, reps, seed=seed)
+    for model in peer_bench.MODELS:
+        setup = peer_bench.setup_for_tasks(cfg, model, tasks, reps, seed=seed)
         print(f"wms bench: peers, {model} model, {tasks} tasks in {reps} replications",
               file=sys.stderr, flush=True)
-        out[model] = bp.compare(setup, n1_slots=SIZES["n1_slots"][pick])
+        out[model] = peer_bench.compare(setup, n1_slots=size.n1_slots)
     return out
 
 
 # PPO ---------------------------------------------------------------------------------
-def bench_ppo(quick: bool, seed: int, updates: int | None, envs: int | None) -> dict:
-    from wms_tools.bench import ppo as bp
+def ppo_training_vs_sb3(quick: bool, seed: int, updates: int | None, envs: int | None) -> dict:
+    """The ppo section: our PPO beside stable-baselines3 and MaskablePPO: env-steps/s, peak
+    RSS, and the trained policies' mean queue."""
+    from wms_tools.bench import ppo as ppo_bench
 
-    pick = 1 if quick else 0
-    spec = bp.RunSpec(trainer="", envs=envs or SIZES["ppo_envs"][pick],
-                      updates=updates or SIZES["ppo_updates"][pick], seed=seed,
-                      eval_warehouses=SIZES["ppo_eval_warehouses"][pick],
-                      eval_slots=SIZES["ppo_eval_slots"][pick])
-    return bp.compare(spec, log=lambda msg: print(f"wms bench: {msg}", file=sys.stderr,
-                                                   flush=True))
+    size = sizes(quick)
+    spec = ppo_bench.RunSpec(trainer="", envs=envs or size.ppo_envs,
+                             updates=updates or size.ppo_updates, seed=seed,
+                             eval_warehouses=size.ppo_eval_warehouses,
+                             eval_slots=size.ppo_eval_slots)
+    return ppo_bench.compare(spec, log=lambda msg: print(f"wms bench: {msg}", file=sys.stderr,
+                                                          flush=True))
 
 
 # Federation --------------------------------------------------------------------------
-def bench_fed(quick: bool, seed: int, domain_id: int, rounds: int | None,
-              networks: tuple[tuple[int, int], ...] | None) -> dict:
-    from wms_tools.bench import fed as bf
+def federated_round_costs(quick: bool, seed: int, domain_id: int, rounds: int | None,
+                          networks: tuple[tuple[int, int], ...] | None) -> dict:
+    """The fed section: round latency, bytes per round and the server's CPU per round, over
+    ROS."""
+    from wms_tools.bench import fed as fed_bench
 
-    return bf.compare(rounds or SIZES["fed_rounds"][1 if quick else 0], domain_id, seed,
-                      log=lambda msg: print(f"wms bench: {msg}", file=sys.stderr, flush=True),
-                      networks=networks or bf.NETWORKS)
+    return fed_bench.compare(rounds or sizes(quick).fed_rounds, domain_id, seed,
+                             log=lambda msg: print(f"wms bench: {msg}", file=sys.stderr,
+                                                   flush=True),
+                             networks=networks or fed_bench.NETWORKS)
 
 
 def _networks(text: str) -> tuple[tuple[int, int], ...]:
@@ -442,20 +463,23 @@ def main(argv: list[str]) -> int:
         start = time.perf_counter()
         if "engine" in sections:
             print("wms bench: engine", file=sys.stderr, flush=True)
-            result["engine"] = bench_engine(args.quick, args.seed)
+            result["engine"] = runner_speed_and_memory(args.quick, args.seed)
         if "ros" in sections:
             domain = args.domain_id if args.domain_id is not None else default_domain_id()
             print(f"wms bench: ros (ROS_DOMAIN_ID={domain})", file=sys.stderr, flush=True)
-            result["ros"] = bench_ros(args.quick, domain, args.ros_slots)
+            result["ros"] = lockstep_speed_over_ros(args.quick, domain, args.ros_slots)
         if "peers" in sections:
-            result["peers"] = bench_peers(args.quick, args.seed, args.tasks, args.replications)
+            result["peers"] = engine_vs_simpy_and_ciw(args.quick, args.seed, args.tasks,
+                                                      args.replications)
         if "ppo" in sections:
-            result["ppo"] = bench_ppo(args.quick, args.seed, args.ppo_updates, args.ppo_envs)
+            result["ppo"] = ppo_training_vs_sb3(args.quick, args.seed, args.ppo_updates,
+                                                args.ppo_envs)
         if "fed" in sections:
             domain = args.domain_id if args.domain_id is not None else default_domain_id()
             print("wms bench: fed", file=sys.stderr, flush=True)
             nets = _networks(args.fed_networks) if args.fed_networks else None
-            result["fed"] = bench_fed(args.quick, args.seed, domain, args.fed_rounds, nets)
+            result["fed"] = federated_round_costs(args.quick, args.seed, domain,
+                                                  args.fed_rounds, nets)
         result["bench_wall_s"] = time.perf_counter() - start
     except (RuntimeError, OSError, subprocess.SubprocessError) as e:
         print(f"wms bench: {e}", file=sys.stderr)

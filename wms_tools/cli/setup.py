@@ -14,11 +14,17 @@ def main(argv: list[str]) -> int:
     parser.add_argument(
         "-v", "--verbose", action="store_true", help="show the output of pip and cmake"
     )
+    parser.add_argument(
+        "--with", dest="groups", action="append", default=[], metavar="GROUP",
+        choices=sorted(workspace.GROUPS),
+        help="also install an optional group of the venv: bench (requirements-bench.txt, "
+        "./wms bench's peers; ./wms bench and ./wms test install it themselves)",
+    )
     args = parser.parse_args(argv)
     # The launcher has already run the setup before starting this process (it needs the
     # venv to get here); running it again costs nothing and covers being called directly.
     try:
-        workspace.ensure_setup(verbose=args.verbose)
+        workspace.ensure_setup(verbose=args.verbose, groups=tuple(args.groups))
     except workspace.SetupError as err:
         print(f"wms setup: {err}")
         return 1
@@ -27,6 +33,9 @@ def main(argv: list[str]) -> int:
     msgs = (ws.SITE_PACKAGES / "wms_msgs").relative_to(ws.ROOT)
     print(f"workspace   {ws.ROOT}")
     print(f"venv        {ws.VENV.name}/ (python {platform.python_version()})")
+    for group, req in ws.GROUPS.items():
+        there = "installed" if ws.group_ready(group) else "not installed"
+        print(f"  {group:<9} {req.name}: {there} (./wms setup --with {group})")
     print(f"wms_msgs    {msgs}/ (cmake build in {ws.MSG_BUILD.relative_to(ws.ROOT)}/)")
     print(f"fed_wms     {ws.INSTALL.name}/lib/{ws.PACKAGE}/: {scripts}")
     print("run one     ./wms run fed_wms <executable> [--ros-args ...]")

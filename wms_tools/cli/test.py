@@ -1,5 +1,10 @@
-"""./wms test [pytest args]: ruff check, the import contract (lint-imports), then pytest; the
-exit code is the worst of them."""
+"""./wms test [--fast] [pytest args]: ruff check, the import contract (lint-imports), the
+type checker (mypy, mypy.ini), then pytest; the exit code is the worst of them.
+
+The default is the full suite, what CI runs (.ci/run), with the 25 slowest tests' times.
+--fast is the inner loop: the same lint, then only the tests marked neither `ros` nor
+`slow` (test/conftest.py says what each marker means).
+"""
 
 from __future__ import annotations
 
@@ -10,7 +15,11 @@ import sys
 from wms_tools.cli import COMMANDS
 from wms_tools.launch import workspace
 
-DEFAULT_PYTEST_ARGS = ["-q", "test"]
+DEFAULT_PYTEST_ARGS = ["-q", "--durations=25", "test"]
+FAST_MARKERS = "not ros and not slow"
+FAST_PYTEST_ARGS = ["-q", "test"]
+# The suite's optional set-up groups: test_bench imports the bench's peers (SB3).
+GROUPS = ("bench",)
 
 
 def main(argv: list[str]) -> int:
@@ -18,12 +27,29 @@ def main(argv: list[str]) -> int:
         parser = argparse.ArgumentParser(
             prog="wms test",
             description=COMMANDS["test"],
-            epilog="Arguments go to pytest unchanged, e.g. ./wms test -x -k workspace. "
-            "Runs in the runtime environment, so tests can import rclpy and wms_msgs.",
+            epilog="Other arguments go to pytest unchanged, e.g. ./wms test -x -k workspace "
+            "or ./wms test --fast -x. Runs in the runtime environment, so tests can import "
+            "rclpy and wms_msgs. Sets up the optional group 'bench' (requirements-bench.txt, "
+            "stamped) first, since test/test_bench.py uses the bench's peers.",
+        )
+        parser.add_argument(
+            "--fast", action="store_true",
+            help=f"the inner loop (under a minute): pytest -m '{FAST_MARKERS}', i.e. no "
+            "tests that start ROS nodes or graphs, run ./wms commands as subprocesses, "
+            f"train or simulate long; default args then: {' '.join(FAST_PYTEST_ARGS)}",
         )
         default = " ".join(DEFAULT_PYTEST_ARGS)
-        parser.add_argument("pytest_args", nargs="*", help=f"default: {default}")
+        parser.add_argument("pytest_args", nargs="*",
+                            help=f"default: {default} (the full suite, what CI runs)")
         parser.parse_args(argv)
+    fast = "--fast" in argv
+    argv = [a for a in argv if a != "--fast"]
+    try:
+        # Before anything runs, so no test changes the venv (the stamps make it free later).
+        workspace.ensure_setup(groups=GROUPS)
+    except workspace.SetupError as err:
+        print(f"wms test: setup failed: {err}", file=sys.stderr)
+        return 1
     root = str(workspace.ROOT)
     print("$ ruff check .", flush=True)
     ruff = subprocess.run([sys.executable, "-m", "ruff", "check", "."], cwd=root).returncode
@@ -32,13 +58,22 @@ def main(argv: list[str]) -> int:
     layers = subprocess.run([str(workspace.VENV / "bin" / "lint-imports"), "--no-cache",
                              "--no-logo"],
                             cwd=root).returncode
-    pytest_args = argv or DEFAULT_PYTEST_ARGS
-    print(f"$ pytest {' '.join(pytest_args)}", flush=True)
+    # The type checker over the cores and the ROS adapters (mypy.ini says which).
+    print("$ mypy", flush=True)
+    types = subprocess.run([sys.executable, "-m", "mypy"], cwd=root).returncode
+    if fast:
+        pytest_args = ["-m", FAST_MARKERS, *(argv or FAST_PYTEST_ARGS)]
+    else:
+        pytest_args = argv or DEFAULT_PYTEST_ARGS
+    shown = " ".join(f"'{a}'" if " " in a else a for a in pytest_args)
+    print(f"$ pytest {shown}", flush=True)
     pytest = subprocess.run([sys.executable, "-m", "pytest", *pytest_args], cwd=root).returncode
     if ruff:
         print(f"wms test: ruff check failed (exit {ruff})", file=sys.stderr)
     if layers:
         print(f"wms test: the import contract is broken (exit {layers}): see lint-imports above",
               file=sys.stderr)
+    if types:
+        print(f"wms test: mypy found type errors (exit {types}): see mypy above", file=sys.stderr)
     # A process killed by signal N reports -N: count it as the shell does (128 + N).
-    return max(rc if rc >= 0 else 128 - rc for rc in (ruff, layers, pytest))
+    return max(rc if rc >= 0 else 128 - rc for rc in (ruff, layers, types, pytest))

@@ -6,7 +6,8 @@ import a third-party package.
 
 Layout of a set-up tree (all of it ignored by git):
 
-    .venv/                      python3 -m venv + pip install -r requirements.txt
+    .venv/                      python3 -m venv + pip install -r requirements.txt; optional
+                                groups (GROUPS: "bench") add their requirements on request
     build/wms_msgs/             cmake build dir of msg_defs (ament_cmake package wms_msgs)
     install/                    one install prefix, laid out the way colcon's merged layout
                                 would be: wms_msgs (generated code, libs, share/) and
@@ -15,7 +16,9 @@ Layout of a set-up tree (all of it ignored by git):
     log/setup-*.log             output of the last pip / cmake run (printed on failure)
 
 Each step is skipped when a stamp file holds the sha256 of its inputs, so a set-up tree
-costs a few file reads and hashes per launch.
+costs a few file reads and hashes per launch. An optional group is a step too, run only
+when asked for (ensure_setup(groups=...)): `./wms bench` and `./wms test` ask for "bench",
+so the peers are installed by the set-up, before the command's work, never in the middle.
 """
 
 from __future__ import annotations
@@ -51,9 +54,15 @@ LAUNCHER_GUARD = "WMS_LAUNCHER_VENV"
 
 # Bump when the shim text below changes, so existing shims are rewritten.
 _SHIM_VERSION = "2"
+# Optional groups of the venv: name -> its requirements file, installed with
+# requirements.txt as constraints (so a group can never replace torch or numpy).
+GROUPS = {
+    "bench": ROOT / "requirements-bench.txt",  # ./wms bench's peers: ciw, simpy, SB3, ...
+}
 # Each stamp lives inside what its step makes, so deleting .venv or install/ redoes the step.
 _STAMPS = {
     "venv": VENV / ".wms-stamp",
+    **{group: VENV / f".wms-stamp-{group}" for group in GROUPS},
     "msgs": INSTALL / ".wms-stamps" / "msgs",
     "package": INSTALL / ".wms-stamps" / "package",
 }
@@ -96,6 +105,11 @@ def _file_parts(*paths: Path) -> list[bytes]:
 def _venv_inputs() -> str:
     # The absolute path is an input: a venv is not relocatable (its scripts' shebangs).
     return _digest([str(VENV).encode(), *_file_parts(ROOT / "requirements.txt")])
+
+
+def _group_inputs(group: str) -> str:
+    # requirements.txt (through the venv's inputs) is an input: it constrains the group.
+    return _digest([_venv_inputs().encode(), *_file_parts(GROUPS[group])])
 
 
 def _msgs_inputs() -> str:
@@ -178,6 +192,16 @@ def _setup_venv(verbose: bool, say) -> None:
     if not verbose:
         pip.append("--progress-bar=off")
     _run_logged("pip", pip, verbose, cwd=ROOT)
+
+
+def _setup_group(group: str, verbose: bool, say) -> None:
+    req = GROUPS[group].relative_to(ROOT)
+    say(f"pip install -r {req} (group {group}, requirements.txt as constraints)")
+    pip = [str(VENV_PYTHON), "-m", "pip", "install", "--no-input", "-r", str(req),
+           "-c", "requirements.txt"]
+    if not verbose:
+        pip.append("--progress-bar=off")
+    _run_logged(f"pip-{group}", pip, verbose, cwd=ROOT)
 
 
 def _build_env() -> dict[str, str]:
@@ -292,22 +316,34 @@ def _setup_lock() -> Iterator[None]:
         yield
 
 
-def _pending() -> list[tuple[str, str]]:
-    """(step, input digest) of every step whose stamp does not match its inputs."""
+def _pending(groups: tuple[str, ...] = ()) -> list[tuple[str, str]]:
+    """(step, input digest) of every step whose stamp does not match its inputs, in order:
+    the venv, then the groups asked for (they install into it), then the builds."""
     steps = [
         ("venv", _venv_inputs(), (VENV_PYTHON,)),
+        *((group, _group_inputs(group), (VENV_PYTHON,)) for group in groups),
         ("msgs", _msgs_inputs(), (SITE_PACKAGES / "wms_msgs",)),
         ("package", _package_inputs(), (INSTALL / "lib" / PACKAGE,)),
     ]
     return [(name, digest) for name, digest, out in steps if not _stamp_ok(name, digest, *out)]
 
 
-def ensure_setup(verbose: bool = False) -> list[str]:
+def group_ready(group: str) -> bool:
+    """Whether the optional group is installed for the current requirements (its stamp)."""
+    return _stamp_ok(group, _group_inputs(group), VENV_PYTHON)
+
+
+def ensure_setup(verbose: bool = False, groups: tuple[str, ...] = ()) -> list[str]:
     """Bring the tree up to date; return the steps that ran ([] when there was nothing to do).
 
+    groups: optional venv groups (names of GROUPS) to install as well, each with its stamp.
     Idempotent. Prints progress to stderr only when a step runs. Raises SetupError.
     """
-    if not _pending():
+    unknown = sorted(set(groups) - set(GROUPS))
+    if unknown:
+        raise SetupError(f"no set-up group {', '.join(unknown)}; there are: {', '.join(GROUPS)}")
+    groups = tuple(dict.fromkeys(groups))
+    if not _pending(groups):
         return []
     start = time.monotonic()
 
@@ -317,9 +353,11 @@ def ensure_setup(verbose: bool = False) -> list[str]:
     done = []
     with _setup_lock():
         # Re-check under the lock: another ./wms may have done the work while we waited.
-        for step, digest in _pending():
+        for step, digest in _pending(groups):
             if step == "venv":
                 _setup_venv(verbose, say)
+            elif step in GROUPS:
+                _setup_group(step, verbose, say)
             elif step == "msgs":
                 _build_msgs(verbose, say)
             else:
