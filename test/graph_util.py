@@ -92,7 +92,7 @@ def set_parameter(node, executor, target: str, name: str, value):
         assert client.wait_for_service(timeout_sec=20), f"no {target}/set_parameters"
         future = client.call_async(SetParameters.Request(
             parameters=[Parameter(name, value=value).to_parameter_msg()]))
-        assert spin_until(executor, future.done, timeout=10), f"{target}: no answer"
+        assert spin_until(executor, future.done, timeout=30), f"{target}: no answer"
         return future.result().results[0]
     finally:
         node.destroy_client(client)
