@@ -9,12 +9,11 @@ come from :func:`sim_warehouse.theory.warehouse_analysis`.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from sim_warehouse.config import load_preset
 from sim_warehouse.theory import SERVICE_MEAN_MODELS, warehouse_analysis
-from wms_tools.cli.common import parse_rates, run_command
+from wms_tools.cli.common import parse_rates, print_result, run_command
 
 PROG = "wms analyze"
 
@@ -222,10 +221,7 @@ def _run(args: argparse.Namespace) -> int:
         for msg in w["warnings"]:
             level = "warning" if msg.startswith("unstable:") else "note"
             print(f"{PROG}: {level}: {w['warehouse']}: {msg}", file=sys.stderr)
-    if args.json:
-        print(json.dumps(result, indent=2, allow_nan=False))
-    else:
-        _print_table(result)
+    print_result(result, args.json, _print_table)
     return 0
 
 

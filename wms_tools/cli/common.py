@@ -1,9 +1,10 @@
 """What the commands share: the prologue of every main() (parse, run, one-line error, exit
-2), the run directory, and the --rates option."""
+2), JSON or table output, the run directory, and the --rates option."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -35,6 +36,14 @@ def run_command(prog: str, parser: argparse.ArgumentParser, body: Body, argv: li
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_USAGE
     return 0 if rc is None else int(rc)
+
+
+def print_result(result: dict, as_json: bool, print_table: Callable[[dict], None]) -> None:
+    """--json: the result as one JSON object (NaN refused: it is no JSON); else the table."""
+    if as_json:
+        print(json.dumps(result, indent=2, allow_nan=False))
+    else:
+        print_table(result)
 
 
 def new_run_dir(root: Path = workspace.ROOT / "runs") -> Path:

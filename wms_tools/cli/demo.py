@@ -125,6 +125,15 @@ def print_table(rows: list[dict], slots: int, slot_s: float, console: Console) -
                   "routes (SCV ~0.17) and 5 s slots (a robot waits for the next slot).")
 
 
+def _run_graph(nodes, out: Path) -> int:
+    """Run the graph to its end; its exit code, with where the logs are when it failed."""
+    code = graph.Supervisor(nodes, out / "logs").run()
+    if code != 0:
+        print(f"wms demo: the graph failed (exit {code}); logs in {out / 'logs'}",
+              file=sys.stderr)
+    return code
+
+
 def _run(args: argparse.Namespace) -> int:
     console = Console(stderr=False)
     configs = load_preset(args.preset)
@@ -138,10 +147,8 @@ def _run(args: argparse.Namespace) -> int:
                                     record=recording)
     console.print(f"wms demo: {len(configs)} warehouses x (sim_warehouse + wms_scheduler) + "
                   f"recorder, policy {args.policy}, {args.slots} slots; files in {out}")
-    code = graph.Supervisor(nodes, out / "logs").run()
+    code = _run_graph(nodes, out)
     if code != 0:
-        print(f"wms demo: the graph failed (exit {code}); logs in {out / 'logs'}",
-              file=sys.stderr)
         return code
     rows = summarise(args.preset, args.policy, args.slots, recording)
     print_table(rows, args.slots, configs[0].slot_s, console)
@@ -173,10 +180,8 @@ def federated_demo(args, configs, out: Path, console: Console) -> int:
     console.print(f"wms demo: {len(configs)} warehouses x (sim_warehouse + learning "
                   f"wms_scheduler) + fed_server + recorder, {args.slots} slots = {updates} "
                   f"PPO updates and FedAvg rounds per warehouse; files in {out}")
-    code = graph.Supervisor(nodes, out / "logs").run()
+    code = _run_graph(nodes, out)
     if code != 0:
-        print(f"wms demo: the graph failed (exit {code}); logs in {out / 'logs'}",
-              file=sys.stderr)
         return code
     series = queue_series(recording)
     rounds = sum(1 for m in read_ros2_messages(str(recording), topics=["/fed/global_weights"]))

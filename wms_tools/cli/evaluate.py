@@ -8,7 +8,6 @@ arguments, picks the policy (:func:`wms_scheduler.evaluation.resolve_policies`) 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 
@@ -18,7 +17,7 @@ from wms_scheduler.evaluation import METRICS, evaluate, resolve_policies
 from wms_scheduler.policies import HEURISTICS
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
 from wms_tools.cli import COMMANDS
-from wms_tools.cli.common import parse_rates, run_command
+from wms_tools.cli.common import parse_rates, print_result, run_command
 
 PROG = "wms evaluate"
 
@@ -217,10 +216,7 @@ def _prepare_and_run(args: argparse.Namespace) -> int:
         for msg in w["warnings"]:
             print(f"{PROG}: warning: {w['warehouse']}: {msg}; the queue grows through the "
                   "episode, its mean depends on the episode length", file=sys.stderr)
-    if args.json:
-        print(json.dumps(result, indent=2, allow_nan=False))
-    else:
-        _print_table(result)
+    print_result(result, args.json, _print_table)
     return 0
 
 

@@ -8,14 +8,13 @@ long-run mean queue on the same chain.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from sim_warehouse.config import ConfigError, load_preset
 from wms_scheduler import optimal as opt
 from wms_scheduler.policies import HEURISTICS
 from wms_tools.cli import COMMANDS
-from wms_tools.cli.common import parse_rates, run_command
+from wms_tools.cli.common import parse_rates, print_result, run_command
 from wms_tools.experiments.optimum import optimum
 
 PROG = "wms optimal"
@@ -149,10 +148,7 @@ def _print(result: dict) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     result = optimal(args)
-    if args.json:
-        print(json.dumps(result, indent=2, allow_nan=False))
-    else:
-        _print(result)
+    print_result(result, args.json, _print)
     if not result["optimal"]["converged"]:
         print(f"{PROG}: relative value iteration did not converge; the bracket above is "
               "the best bound reached", file=sys.stderr)
