@@ -9,6 +9,7 @@
     world    SimWorld: one warehouse as the node runs it (checks assignments); Report
     theory   queueing theory: the paper's formulas (eqs 1, 3, 5-8) beside exact values
     stats    mean_ci, batch_means_ci: confidence intervals for simulation output
+    state_file  checkpoint files: named arrays + JSON, atomic writes, no pickle; RNG states
 
 node.py is the sim_warehouse node (layer 3): SimWorld on ROS 2.
 """

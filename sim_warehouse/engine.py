@@ -14,10 +14,15 @@ One slot t, in order:
   4. Poisson storage and retrieval arrivals of the slot join the queues, items uniform
      over the P x Q blocks, arrival times uniform within the slot.
 Robots start free at the stations' corner and the queues start empty.
+
+state_dict() is everything that changes as the engine runs, as named arrays (the random
+stream's state included), so a checkpoint holds no pickled engine; load_state_dict() on an
+engine of the same configs goes on exactly where the saved one was.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import NamedTuple
 
 import numpy as np
@@ -26,9 +31,15 @@ from . import layout as travel
 from .config import WarehouseConfig
 from .kinds import IDLE, RETRIEVAL, STORAGE
 from .queues import Dispatch, TaskQueues
+from .state_file import rng_state, set_rng_state
 from .view import RobotArrays, SlotView, build_view
 
 _EPS_S = 1e-9  # a task ending exactly on a slot boundary frees its robot at that boundary
+#: what state_dict saves besides the RNG, the slot and the last events: the engine's arrays
+_STATE = ("next_task_id", "busy", "remaining_s", "task_id", "task_kind", "service_s", "wait_s",
+          "row", "col", "last_arrivals", "last_dispatched")
+#: and the queues' (their capacity is the arrays' last axis)
+_QUEUE_STATE = ("head", "tail", "task_id", "row", "col", "arrival_s")
 
 
 class Events(NamedTuple):
@@ -115,6 +126,46 @@ class BatchEngine:
     def view(self) -> SlotView:
         return build_view(self.slot, self.now_s, self.queues, self.robots(),
                           self.last_arrivals, self.last_dispatched)
+
+    # Saving -----------------------------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Everything that changes as the engine runs, as named arrays (copies)."""
+        d = {"rng": rng_state(self.rng), "slot": np.array(self.slot, np.int64),
+             **{name: getattr(self, name) for name in _STATE},
+             **{f"queue.{name}": getattr(self.queues, name) for name in _QUEUE_STATE},
+             **{f"events.{name}": a for name, a in self.last_events._asdict().items()}}
+        return {name: np.array(a) for name, a in d.items()}
+
+    def load_state_dict(self, d: Mapping[str, np.ndarray]) -> None:
+        """Continue from a :meth:`state_dict` of an engine of the same configs; ValueError
+        naming the first missing or misshapen array, and nothing changes then."""
+
+        def get(name: str, like: np.ndarray | None = None) -> np.ndarray:
+            if name not in d:
+                raise ValueError(f"engine state: {name} missing")
+            a = np.asarray(d[name])
+            if like is None:
+                return a.copy()
+            if a.shape != like.shape:
+                raise ValueError(f"engine state: {name} of shape {a.shape}, expected "
+                                 f"{like.shape}")
+            return a.astype(like.dtype)
+
+        shape = np.shape(d["queue.task_id"]) if "queue.task_id" in d else ()
+        queues = TaskQueues(self.n, shape[2] if len(shape) == 3 and shape[2] >= 1 else 1)
+        state = {name: get(name, getattr(self, name)) for name in _STATE}
+        queue_state = {name: get(f"queue.{name}", getattr(queues, name))
+                       for name in _QUEUE_STATE}
+        events = Events(*(get(f"events.{name}") for name in Events._fields))
+        slot = int(get("slot", np.zeros((), np.int64)))
+        rng = np.random.default_rng(0)
+        set_rng_state(rng, get("rng"))
+        # every array checked: now the engine changes
+        for name, a in state.items():
+            setattr(self, name, a)
+        for name, a in queue_state.items():
+            setattr(queues, name, a)
+        self.queues, self.last_events, self.slot, self.rng = queues, events, slot, rng
 
     # One slot ---------------------------------------------------------------------
     def step(self, actions: np.ndarray) -> StepResult:

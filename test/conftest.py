@@ -10,6 +10,11 @@ A file that is all one kind says so once, in its `pytestmark`; otherwise each te
 
 from __future__ import annotations
 
+import os
+import pickle
+import shlex
+from pathlib import Path
+
 import pytest
 
 
@@ -37,3 +42,28 @@ def capture_updates():
         return sent
 
     return capture
+
+
+class _RunsCode:
+    """Unpickling this runs a shell command: what a crafted checkpoint would do."""
+
+    def __init__(self, command: str):
+        self.command = command
+
+    def __reduce__(self):
+        return os.system, (self.command,)
+
+
+@pytest.fixture
+def crafted_pickles(tmp_path) -> tuple[list[Path], Path]:
+    """([raw pickle, torch.save zip], marker): files whose unpickling would create the
+    marker file; a loader that refuses them unread leaves no marker."""
+    import torch  # here: most tests need no torch
+
+    marker = tmp_path / "the_pickle_ran"
+    payload = _RunsCode(f"touch {shlex.quote(str(marker))}")
+    raw, zipped = tmp_path / "crafted_raw.pt", tmp_path / "crafted_zip.pt"
+    raw.write_bytes(pickle.dumps(payload))
+    torch.save(payload, zipped)
+    assert not marker.exists()
+    return [raw, zipped], marker

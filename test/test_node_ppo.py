@@ -115,12 +115,15 @@ def checkpoints(tmp_path_factory):
     other = dataclasses.replace(CFG, fleet=CFG.fleet[:4])
     WarehouseLearner.create(other, 1, 0, PPOConfig(rollout_steps=16)).save(d / "small.pt")
     (d / "corrupt.pt").write_bytes(b"\x80\x02garbage")
+    (d / "empty.pt").write_bytes(b"")   # what a crash between creating and writing leaves
     return d
 
 
-def test_act_mode_schedules_and_refuses_a_bad_checkpoint_at_run_time(tmp_path, checkpoints):
+def test_act_mode_schedules_and_refuses_a_bad_checkpoint_at_run_time(tmp_path, checkpoints,
+                                                                     crafted_pickles):
     from wms_msgs.msg import QueueState
 
+    crafted, marker = crafted_pickles   # anyone on the domain may set `checkpoint`
     env = graph_env()
     queue = {}
     with probe_node(env) as (node, executor):
@@ -137,6 +140,9 @@ def test_act_mode_schedules_and_refuses_a_bad_checkpoint_at_run_time(tmp_path, c
             results = {name: set_parameter(node, executor, "/warehouse_1/wms_scheduler",
                                            "checkpoint", str(checkpoints / name))
                        for name in ("corrupt.pt", "small.pt", "w1.pt")}
+            for path in crafted:
+                results[path.name] = set_parameter(node, executor, "/warehouse_1/wms_scheduler",
+                                                   "checkpoint", str(path))
             results["nearest"] = set_parameter(node, executor, "/warehouse_1/wms_scheduler",
                                                "policy", "nearest")
             seen = len(queue)
@@ -147,6 +153,9 @@ def test_act_mode_schedules_and_refuses_a_bad_checkpoint_at_run_time(tmp_path, c
     assert not results["corrupt.pt"].successful and "unreadable" in results["corrupt.pt"].reason
     assert not results["small.pt"].successful and "does not fit" in results["small.pt"].reason
     assert results["w1.pt"].successful
+    assert not marker.exists(), "the crafted pickle ran in the WMS"
+    for path in crafted:
+        assert not results[path.name].successful and "unreadable" in results[path.name].reason
     assert not results["nearest"].successful
     assert "only a switch between heuristics" in results["nearest"].reason
     assert sum(m.dispatched_storage + m.dispatched_retrieval for m in queue.values()) > 0
@@ -154,6 +163,7 @@ def test_act_mode_schedules_and_refuses_a_bad_checkpoint_at_run_time(tmp_path, c
 
 @pytest.mark.parametrize("name, why", [("missing.pt", "no such file"),
                                        ("corrupt.pt", "unreadable"),
+                                       ("empty.pt", "empty file"),
                                        ("small.pt", "does not fit")])
 def test_act_mode_with_a_bad_checkpoint_exits_2_with_one_line(checkpoints, name, why):
     run = subprocess.run(node_command("wms_scheduler", policy="ppo", mode="act",

@@ -50,3 +50,14 @@ def test_bad_training_input_exits_2_with_one_line(tmp_path, capsys):
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and key in err, err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("mode, damaged", [("dl", "warehouse_1/checkpoint.pt"),
+                                           ("fl", "fed_server.pt")])
+def test_resume_from_an_empty_checkpoint_exits_2_with_one_line(tmp_path, capsys, mode, damaged):
+    (tmp_path / damaged).parent.mkdir(parents=True, exist_ok=True)
+    (tmp_path / damaged).write_bytes(b"")   # what a crash between create and write leaves
+    assert cmd_train.main(["--mode", mode, "--resume", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and damaged in err and "empty file" in err, err
+

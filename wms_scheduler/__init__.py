@@ -9,6 +9,7 @@
     normalize       RunningMeanStd, BlockNormalizer: observation and return statistics
     env             WarehouseVecEnv (batched, for training), the Gymnasium WarehouseEnv
     trainer         WarehouseLearner (DL), OnlineLearner, checkpoints, agent_policy
+    checkpoint      a nested state (tensors, arrays, JSON values) as one state file
     federated       FederatedTrainer: FL rounds (Alg. 2) in-process, the server's version 0
     agent_weights   which of an agent's tensors travel in the federation, and loading them
     policy_factory  the node's policy from its parameters (heuristic, act, learn, resume)

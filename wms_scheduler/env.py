@@ -64,6 +64,16 @@ class WarehouseVecEnv:
         never = np.zeros(self.num_envs, bool)
         return obs, mask, rewards, never, never, info
 
+    def state_dict(self) -> dict:
+        """What changes as the warehouses run: the engine's arrays and the window's start."""
+        return {"engine": self.engine.state_dict(), "window_start": self._start}
+
+    def load_state_dict(self, d: dict) -> None:
+        """Continue from a :meth:`state_dict` of an environment of the same configs."""
+        self.engine.load_state_dict(d["engine"])
+        self._start = int(d["window_start"])
+        self._observe()
+
 
 class WarehouseEnv(gym.Env):
     """One warehouse, Gymnasium API. Action: MultiDiscrete([3] * K), per robot idle /

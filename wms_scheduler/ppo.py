@@ -32,6 +32,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from sim_warehouse.state_file import rng_state, set_rng_state
+
 from .networks import NETWORKS
 from .normalize import RunningMeanStd
 from .observation import PER_ROBOT_FEATURES
@@ -342,7 +344,7 @@ class PPO:
             "obs_rms": self.obs_rms.state_dict(), "return_rms": self.return_rms.state_dict(),
             "returns": None if self.returns is None else self.returns.copy(),
             "sample_gen": self.sample_gen.get_state(),
-            "shuffle_rng": self.shuffle_rng.bit_generator.state,
+            "shuffle_rng": rng_state(self.shuffle_rng),
             "updates": self.updates, "steps": self.steps, "total_updates": self.total_updates,
             "rollout": asdict(self.rollout),
         }
@@ -357,7 +359,7 @@ class PPO:
         self.return_rms.load_state_dict(d["return_rms"])
         self.returns = None if d["returns"] is None else np.array(d["returns"])
         self.sample_gen.set_state(d["sample_gen"])
-        self.shuffle_rng.bit_generator.state = d["shuffle_rng"]
+        set_rng_state(self.shuffle_rng, d["shuffle_rng"])
         self.updates, self.steps = d["updates"], d["steps"]
         self.total_updates = d["total_updates"]
         self.rollout = Rollout(**d["rollout"])

@@ -5,21 +5,26 @@ Each warehouse gets `envs` parallel copies of itself, stepped together by one en
 the policy forward is batched over them. The warehouses run on (env.py: continuing); an
 episode is a window of episode_slots slots. A checkpoint (after an update) holds the agent
 and the whole environment state, so a resumed run continues exactly as if never stopped.
+
+Checkpoints are files of wms_scheduler.checkpoint: arrays plus JSON, written atomically,
+read without unpickling anything (a checkpoint path can be a node parameter, set by
+anyone on the ROS domain). They hold "agent" (PPO.state_dict()), "observation", "config"
+(the warehouse trained on, as its ROS parameters) and, from a WarehouseLearner, the state
+of its environments and episode log ("env" ...).
 """
 
 from __future__ import annotations
 
-import pickle
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from sim_warehouse.config import Layout, WarehouseConfig
 from sim_warehouse.view import SlotView
 
+from . import checkpoint
 from .env import WarehouseVecEnv
 from .observation import encode, observation_size
 from .policies import Policy
@@ -96,39 +101,77 @@ class WarehouseLearner:
 
     # Checkpoints ------------------------------------------------------------------
     def save(self, path: Path) -> None:
-        state = {"agent": self.agent.state_dict(), "env": pickle.dumps(self.env),
-                 "obs": self.obs, "mask": self.mask, "episodes": self.episodes,
-                 "log": [vars(e) for e in self.log], "reward_sum": self._reward_sum,
-                 "queue_sum": self._queue_sum, "config": self.config,
-                 "observation": self.env.observation}
+        """The agent, the environments (its `envs` copies of its warehouse) and the
+        episode bookkeeping: load() goes on exactly from here."""
+        log = {k: np.array([getattr(e, k) for e in self.log], t)
+               for k, t in (("episode", np.int64), ("reward", np.float64),
+                            ("mean_queue", np.float64), ("steps", np.int64))}
+        state = {"agent": self.agent.state_dict(), "observation": self.env.observation,
+                 "config": self.config, "env": self.env.state_dict(),
+                 "envs": self.env.num_envs, "reward_cfg": asdict(self.env.reward_cfg),
+                 "obs": self.obs, "mask": self.mask, "episodes": self.episodes, "log": log,
+                 "reward_sum": self._reward_sum, "queue_sum": self._queue_sum}
         save_checkpoint(path, state)
 
     @classmethod
     def load(cls, path: Path) -> WarehouseLearner:
+        """A learner from save(); ValueError of one line when the file cannot be used."""
         state = load_checkpoint(path)
         if "env" not in state:
-            raise ValueError(f"{path}: a policy checkpoint without training state")
-        learner = cls(state["config"], PPO.from_state_dict(state["agent"]),
-                      pickle.loads(state["env"]))
-        learner.obs, learner.mask = state["obs"], state["mask"]
-        learner.episodes = state["episodes"]
-        learner.log = [EpisodeLog(**e) for e in state["log"]]
-        learner._reward_sum, learner._queue_sum = state["reward_sum"], state["queue_sum"]
+            raise ValueError(f"checkpoint {str(path)!r}: a policy checkpoint without training "
+                             "state")
+        try:
+            cfg = state["config"]
+            env = WarehouseVecEnv([cfg] * state["envs"], 0, state["observation"],
+                                  RewardConfig(**state["reward_cfg"]))
+            env.load_state_dict(state["env"])   # the seed above is replaced by the saved state
+            learner = cls(cfg, PPO.from_state_dict(state["agent"]), env)
+            learner.obs, learner.mask = state["obs"], state["mask"]
+            learner.episodes = state["episodes"]
+            log = state["log"]
+            learner.log = [EpisodeLog(int(e), float(r), float(q), int(s)) for e, r, q, s in
+                           zip(log["episode"], log["reward"], log["mean_queue"], log["steps"])]
+            learner._reward_sum, learner._queue_sum = state["reward_sum"], state["queue_sum"]
+        except _DAMAGED as e:
+            raise _damaged(path, "training state", e) from None
         return learner
 
 
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write a checkpoint atomically (a crash mid-save keeps the old file); its "config",
+    a WarehouseConfig, is kept as the config's ROS parameters."""
+    state = dict(state)
+    if isinstance(state.get("config"), WarehouseConfig):
+        state["config"] = state["config"].to_params()
+    checkpoint.save(path, state)
+
+
 def load_checkpoint(path: str | Path) -> dict:
-    """Read a checkpoint file; ValueError with the reason if it is missing or not one."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"checkpoint {str(path)!r}: no such file")
+    """Read a checkpoint file; ValueError with the reason if it is missing or not one.
+    Nothing in it is unpickled: a crafted file runs no code."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # torch raises many kinds for a corrupt file
-        raise ValueError(f"checkpoint {str(path)!r}: unreadable ({type(e).__name__})") from None
-    if not isinstance(state, dict) or "agent" not in state:
-        raise ValueError(f"checkpoint {str(path)!r}: not a fed_wms checkpoint")
+        state = checkpoint.load(path)
+    except ValueError as e:
+        raise ValueError(f"checkpoint {e}") from None
+    if "agent" not in state:
+        raise ValueError(f"checkpoint {str(path)!r}: not a fed_wms checkpoint (no agent)")
+    if "config" in state:
+        try:
+            if not isinstance(state["config"], dict):
+                raise TypeError(f"{type(state['config']).__name__}, not a dict of parameters")
+            state["config"] = WarehouseConfig.from_params(state["config"])
+        except _DAMAGED as e:
+            raise _damaged(path, "config", e) from None
     return state
+
+
+#: what a state of the wrong structure raises on the way into the agent or environment
+_DAMAGED = (KeyError, TypeError, ValueError, AttributeError, IndexError, RuntimeError)
+
+
+def _damaged(path: str | Path, what: str, e: Exception) -> ValueError:
+    reason = " ".join(str(e).split())[:200]
+    return ValueError(f"checkpoint {str(path)!r}: damaged {what} ({type(e).__name__}: {reason})")
 
 
 def load_agent_for(path: str | Path, cfg: WarehouseConfig) -> tuple[PPO, str]:
@@ -149,8 +192,8 @@ def load_agent(path: str | Path) -> tuple[PPO, dict]:
     state = load_checkpoint(path)
     try:
         return PPO.from_state_dict(state["agent"]), state
-    except (KeyError, TypeError, RuntimeError) as e:
-        raise ValueError(f"checkpoint {str(path)!r}: damaged agent state ({e})") from None
+    except _DAMAGED as e:
+        raise _damaged(path, "agent state", e) from None
 
 
 def agent_policy(agent: PPO, observation: str, layout: Layout,
@@ -196,12 +239,3 @@ class OnlineLearner:
 
     def state_dict(self) -> dict:
         return {"agent": self.agent.state_dict(), "observation": self.observation}
-
-
-def save_checkpoint(path: Path, state: dict) -> None:
-    """torch.save to a temporary file, then rename: a crash mid-save keeps the old file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)

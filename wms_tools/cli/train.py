@@ -140,7 +140,7 @@ def _run(args: argparse.Namespace) -> int:
     for cfg in configs:
         ckpt = out / cfg.name / "checkpoint.pt"
         if args.resume and ckpt.exists():
-            learners.append(WarehouseLearner.load(ckpt))
+            learners.append(_resumed(WarehouseLearner.load, ckpt))
         else:
             learners.append(WarehouseLearner.create(cfg, args.envs, args.seed, ppo,
                                                     args.observation, reward_cfg))
@@ -152,7 +152,7 @@ def _run(args: argparse.Namespace) -> int:
             print(f"wms train: {e}", file=sys.stderr)
             return 2
         if args.resume and (out / "fed_server.pt").exists():
-            trainer.load_server(out)   # the learners' weights come from their checkpoints
+            _resumed(trainer.load_server, out)   # the learners' weights: their checkpoints
         elif not args.resume:
             (out / "fed_rounds.csv").write_text("round,selected,accepted,stragglers,steps\n")
     written = {ln.config.name: len(ln.log) if args.resume else 0 for ln in learners}
@@ -210,6 +210,15 @@ def _run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str]) -> int:
     return run_command("wms train", parser(), _run, argv)
+
+
+def _resumed(load, path: Path):
+    """load(path) for --resume; a checkpoint that cannot be used (missing, empty, damaged,
+    another run's) is bad input: ConfigError, its one line, exit 2."""
+    try:
+        return load(path)
+    except ValueError as e:
+        raise ConfigError(f"--resume: {e}") from None
 
 
 def _ids(ids) -> str:
