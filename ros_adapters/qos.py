@@ -9,14 +9,30 @@ SLOT_TOPICS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
 
-#: /fed/round and /fed/global_weights: the latest one reaches late joiners.
+#: /fed/round and /fed/global_weights, /fed/status: the latest one reaches late joiners.
+#: A writer's profile: it keeps the one sample a late joiner needs.
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                      reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
+#: The readers of LATCHED topics. On a keyless topic the reader's KEEP_LAST depth is shared
+#: by all writers: at depth 1 one refused sample arriving before the callback took the
+#: genuine one replaced it (a 50 Hz flood of junk globals made every round run into its
+#: deadline; one replayed global made a WMS miss the genuine one). At 16 a flood must land
+#: 16 samples inside one callback's latency (refusing one takes about a ms), and the
+#: memory it can hold stays bounded: 16 of ModelWeights' bounded size (about 1 MB each).
+LATCHED_READER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
+                            reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
 #: /fed/local_weights: reliable. On a keyless topic a reader's KEEP_LAST depth is shared by
 #: all writers, so it must hold every warehouse's update of a round arriving at once (with
-#: depth 10, 30 warehouses lost half their updates silently: ./wms bench --only fed).
-FED_UPDATES = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=256,
+#: depth 10, 30 warehouses lost half their updates silently: ./wms bench --only fed); 64 is
+#: twice that bench's M-bar. The depth also bounds what junk can hold: Fast DDS refuses a
+#: sample over ModelWeights' bound at the transport (ros_adapters/fastdds_profiles.xml,
+#: silently for the node: one Fast DDS error line each), and below it at most `depth`
+#: samples of 1.06 MB wait in the reader (a flood of them grew the server by 210 MB at
+#: depth 256), then the node's size check refuses them.
+FED_UPDATES = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)

@@ -31,6 +31,8 @@ def _bare_env() -> dict[str, str]:
         "PYTHONPATH",
         "ROS_AUTOMATIC_DISCOVERY_RANGE",
         "RMW_IMPLEMENTATION",
+        "FASTRTPS_DEFAULT_PROFILES_FILE",
+        "RMW_FASTRTPS_USE_QOS_FROM_XML",
     ):
         env.pop(var, None)
     venv_bin = str(workspace.VENV / "bin")
@@ -189,6 +191,9 @@ def test_runtime_env_localhost_and_prefixes():
     env = workspace.runtime_env({"PATH": "/usr/bin", "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"})
     assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
     assert env["RMW_IMPLEMENTATION"] == "rmw_fastrtps_cpp"
+    # the Fast DDS profiles that refuse oversized ModelWeights (test_fed_flood.py)
+    assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(workspace.DDS_PROFILES)
+    assert workspace.DDS_PROFILES.is_file() and env["RMW_FASTRTPS_USE_QOS_FROM_XML"] == "1"
     assert env["AMENT_PREFIX_PATH"] == f"{workspace.INSTALL}:{workspace.VENV}"
     assert env["LD_LIBRARY_PATH"] == str(workspace.INSTALL / "lib")
     assert env["PYTHONPATH"] == f"{ROOT}:{workspace.SITE_PACKAGES}"

@@ -1,4 +1,5 @@
-# Name and shape of one tensor inside ModelWeights.data (row-major, float32).
+# Name and shape of one tensor inside ModelWeights.data (row-major, float32). Bounded, so
+# that ModelWeights is (see there).
 
-string name
-uint32[] shape
+string<=128 name
+uint32[<=8] shape

@@ -45,6 +45,7 @@ MSG_SRC = ROOT / "msg_defs"
 MSG_BUILD = BUILD / "wms_msgs"
 PY_VERSION = f"python{sys.version_info.major}.{sys.version_info.minor}"
 SITE_PACKAGES = INSTALL / "lib" / PY_VERSION / "site-packages"
+DDS_PROFILES = ROOT / "ros_adapters" / "fastdds_profiles.xml"
 
 PACKAGE = "fed_wms"
 
@@ -397,6 +398,10 @@ def runtime_env(base: Mapping[str, str] = os.environ) -> dict[str, str]:
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     # The only RMW the requirements install.
     env["RMW_IMPLEMENTATION"] = "rmw_fastrtps_cpp"
+    # Fast DDS refuses an oversized ModelWeights at the transport with these profiles
+    # (the file says how): forced, since the federation's memory bound depends on them.
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(DDS_PROFILES)
+    env["RMW_FASTRTPS_USE_QOS_FROM_XML"] = "1"
     return env
 
 
