@@ -1,8 +1,10 @@
 """MCAP recording and replay: rosbag2 (Jazzy) layout, read back by third-party readers.
 
-Unit tests of wms_tools.recording.mcap_ros2 (schema text, QoS YAML, metadata), then real processes
-on their own ROS domains: a publisher, two recorders (one stopped by SIGTERM, one by
-SIGINT) read back with mcap + mcap-ros2-support, and a replay into a raw subscriber.
+Unit tests of wms_tools.recording.mcap_ros2 (schema text, QoS YAML, metadata) and of the
+recovery of a file cut off anywhere, then real processes on their own ROS domains: a
+publisher, three recorders (one stopped by SIGTERM, one by SIGINT, one killed by SIGKILL
+and recovered with ./wms recover) read back with mcap + mcap-ros2-support, and a replay
+into a raw subscriber.
 """
 
 from __future__ import annotations
@@ -184,6 +186,95 @@ def test_serialized_metadata_is_bag_metadata_v9():
                               "duration": meta["duration"], "message_count": 3}]  # fmt: skip
 
 
+# --------------------------------------------------------------------------- recovery
+
+
+def _messages(path: Path) -> list[tuple]:
+    """(topic, data, log_time, publish_time, sequence) of a whole file, in file order."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as stream:
+        return [(c.topic, m.data, m.log_time, m.publish_time, m.sequence)
+                for _s, c, m in make_reader(stream).iter_messages(log_time_order=False)]
+
+
+def test_recover_keeps_every_complete_chunk_of_a_file_cut_anywhere(tmp_path):
+    """What a killed recorder leaves: the bytes on disk while its BagWriter is open, cut
+    anywhere. Recovery gives exactly the messages of the chunks complete before the cut."""
+    from mcap.reader import make_reader
+
+    from wms_tools.recording.recover import recover
+
+    prefixes = bag.ament_prefixes(workspace.runtime_env(os.environ))
+    writer = bag.BagWriter(tmp_path / "rec.mcap", prefixes=prefixes, chunk_size=300)
+    writer.add_topic("/a", "std_msgs/msg/String", [bag.Qos()], "RIHS01_aa")
+    writer.add_topic("/b", "std_msgs/msg/Header", [bag.Qos(durability="transient_local")])
+    for i in range(60):
+        writer.write("/a" if i % 3 else "/b", os.urandom(20 + i % 17), 1000 + i, 500 + i)
+    left = (tmp_path / "rec.mcap").read_bytes()  # what a SIGKILL now would leave
+    writer.close()
+    whole = _messages(tmp_path / "rec.mcap")
+    with open(tmp_path / "rec.mcap", "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    chunks = summary.chunk_indexes
+    # every chunk but the open one is on disk (not in Python's buffer)
+    assert len(chunks) >= 10
+    assert all(c.chunk_start_offset + c.chunk_length <= len(left) for c in chunks[:-1])
+    ends = [c.chunk_start_offset + c.chunk_length for c in chunks]
+    cuts = {len(left), *range(chunks[0].chunk_start_offset, len(left), 331)}
+    cuts |= {e + d for e in ends for d in (-1, 0, 1) if e + d <= len(left)}
+    for cut in sorted(cuts):
+        src = tmp_path / f"cut{cut}.mcap"
+        src.write_bytes(left[:cut])
+        r = recover(src)
+        done = [c.message_end_time for c, e in zip(chunks, ends) if e <= cut]
+        expected = [m for m in whole if done and m[2] <= done[-1]]
+        assert _messages(r.output) == expected, cut
+        assert (r.chunks, r.complete, bool(r.stopped)) == (len(done), False, True)
+        recovered = bag.open_recording(r.output)  # summary, index, rosbag2 metadata
+        assert recovered.message_count == len(expected)
+        assert recovered.metadata["message_count"] == len(expected)
+        if not done:  # the channels are in the first chunk
+            assert recovered.topics == []
+            continue
+        assert [(t.name, t.type, t.type_hash) for t in recovered.topics] == [
+            ("/a", "std_msgs/msg/String", "RIHS01_aa"), ("/b", "std_msgs/msg/Header", "")]
+        assert recovered.topics[1].offered_qos_profiles == [bag.Qos(durability="transient_local")]
+    # a whole file recovers to itself, schemas included
+    r = recover(tmp_path / "rec.mcap", tmp_path / "again.mcap")
+    assert r.complete and r.stopped == "" and _messages(r.output) == whole
+    with open(r.output, "rb") as stream:
+        schemas = make_reader(stream).get_summary().schemas
+    assert {s.name: s.data for s in schemas.values()} == {
+        s.name: s.data for s in summary.schemas.values()}
+
+
+@pytest.mark.parametrize("content", [b"", b"\x89MCA", b"not an mcap file at all", None])
+def test_recover_of_what_is_not_mcap_is_one_line_and_exit_2(tmp_path, capsys, content):
+    from wms_tools.cli import recover
+
+    path = tmp_path / "in.mcap"
+    if content is not None:
+        path.write_bytes(content)
+    assert recover.main([str(path), "-o", str(tmp_path / "out.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and str(path) in err, err
+    assert not (tmp_path / "out.mcap").exists()
+    with pytest.raises(bag.RecordingError, match="not an MCAP file|No such file"):
+        bag.open_recording(path)  # what replay reads: one line too, no traceback
+
+
+def test_recover_never_overwrites(tmp_path, capsys):
+    from wms_tools.cli import recover
+
+    with bag.BagWriter(tmp_path / "in.mcap", prefixes=[]):
+        pass
+    (tmp_path / "out.mcap").write_bytes(b"keep")
+    assert recover.main([str(tmp_path / "in.mcap"), "-o", str(tmp_path / "out.mcap")]) == 2
+    assert "not overwriting" in capsys.readouterr().err
+    assert (tmp_path / "out.mcap").read_bytes() == b"keep"
+
+
 # --------------------------------------------------------------------------- processes
 
 PUBLISHER = """
@@ -285,28 +376,40 @@ def _stop(proc: subprocess.Popen, sig: int, timeout: float = 15.0) -> int:
         raise
 
 
-def _recorder(out: Path) -> list[str]:
+#: the SIGKILLed recorder's chunk size, flush timer off: this recording makes 4 chunks and
+#: leaves about 1 KB of messages in the open fifth one
+KILLED_CHUNK = 1800
+
+
+def _recorder(out: Path, *params: str) -> list[str]:
     return [WMS, "run", "fed_wms", "recorder", "--ros-args", "-p", f"output:={out}",
-            "-p", "expect_topics:=3", "-p", "discovery_period_s:=0.2"]  # fmt: skip
+            "-p", "expect_topics:=3", "-p", "discovery_period_s:=0.2",
+            *(a for p in params for a in ("-p", p))]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
-    """Record the test publisher with two recorders; stop one by SIGTERM, one by SIGINT."""
+    """Record the test publisher with three recorders; stop one by SIGTERM, one by SIGINT,
+    and kill one (SIGKILL) with its last chunk open."""
     tmp = tmp_path_factory.mktemp("recording")
     env = _env(DOMAIN)
-    files = {"sigterm": tmp / "term" / "rec.mcap", "sigint": tmp / "int" / "rec.mcap"}
+    files = {"sigterm": tmp / "term" / "rec.mcap", "sigint": tmp / "int" / "rec.mcap",
+             "sigkill": tmp / "kill" / "rec.mcap"}
+    params = {"sigkill": (f"chunk_size:={KILLED_CHUNK}", "flush_period_s:=0.0")}
     procs = []
     try:
-        pub = _start([sys.executable, "-c", PUBLISHER, str(N_REPORTS), str(N_QUEUE), "2"],
+        pub = _start([sys.executable, "-c", PUBLISHER, str(N_REPORTS), str(N_QUEUE), "3"],
                      tmp / "pub.log", env, stdin=subprocess.PIPE)  # fmt: skip
         procs.append(pub)
         time.sleep(0.3)  # the latched message goes out before the recorders exist
-        recs = {k: _start(_recorder(f), tmp / f"{k}.log", env) for k, f in files.items()}
+        recs = {k: _start(_recorder(f, *params.get(k, ())), tmp / f"{k}.log", env)
+                for k, f in files.items()}  # fmt: skip
         procs += recs.values()
         for k in recs:
             _wait_for(tmp / f"{k}.log", "recorder.ready: recording 3 topics", procs)
         _wait_for(tmp / "pub.log", "PUBLISHED", procs)
+        time.sleep(0.5)  # acknowledged by DDS; now taken by the recorders' callbacks too
+        assert _stop(recs["sigkill"], signal.SIGKILL) == -signal.SIGKILL
         assert _stop(recs["sigterm"], signal.SIGTERM) == 0, (tmp / "sigterm.log").read_text()
         assert _stop(recs["sigint"], signal.SIGINT) == 0, (tmp / "sigint.log").read_text()
         pub.stdin.close()
@@ -390,19 +493,63 @@ def test_recording_reads_back_with_third_party_readers(recordings, stopped_by):
 
 @pytest.mark.ros
 def test_both_recorders_got_the_same_bytes(recordings):
-    data = {k: [(t, m.data) for t, m, _d in _read(p)[2]] for k, p in recordings.items()}
+    data = {k: [(t, m.data) for t, m, _d in _read(recordings[k])[2]] for k in ("sigterm",
+                                                                          "sigint")}
     key = lambda pair: pair[0]  # noqa: E731  (order within a topic is what must agree)
     assert sorted(data["sigterm"], key=key) == sorted(data["sigint"], key=key)
 
 
+@pytest.fixture(scope="module")
+def recovered(recordings):
+    """`./wms recover` of the SIGKILLed recorder's file: (the command's result, its file)."""
+    out = recordings["sigkill"].with_name("recovered.mcap")
+    run = subprocess.run([WMS, "recover", str(recordings["sigkill"]), "-o", str(out)],
+                         cwd=workspace.ROOT, capture_output=True, text=True, timeout=60)
+    return run, out
+
+
 @pytest.mark.ros
-def test_replay_republishes_the_same_bytes(recordings, tmp_path):
+def test_a_sigkilled_recorders_file_is_recovered_up_to_its_open_chunk(recordings, recovered):
+    with pytest.raises(bag.RecordingError, match="no footer and index.*./wms recover"):
+        bag.open_recording(recordings["sigkill"])  # what a kill leaves: no index, no footer
+    run, out = recovered
+    assert run.returncode == 0, run.stderr
+    assert "cut off" in run.stdout and str(out) in run.stdout, run.stdout
+    header, summary, decoded, metadata = _read(out)  # mcap-ros2-support decodes it all
+    _, clean_summary, clean, _ = _read(recordings["sigterm"])
+    assert header.profile == "ros2" and summary.chunk_indexes and summary.statistics
+
+    def channels(s):
+        return {c.topic: (s.schemas[c.schema_id].name, s.schemas[c.schema_id].data,
+                          c.message_encoding, c.metadata) for c in s.channels.values()}
+
+    assert channels(summary) == channels(clean_summary)
+    lost = 0
+    for topic in TYPES:
+        got = [m for t, m, _d in decoded if t == topic]
+        recorded = [m for t, m, _d in clean if t == topic]
+        # each topic's messages: the first ones the clean recorder got, in order, unchanged
+        assert [m.data for m in got] == [m.data for m in recorded[: len(got)]], topic
+        assert [m.sequence for m in got] == list(range(1, len(got) + 1))
+        lost += sum(31 + len(m.data) for m in recorded[len(got):])  # message record bytes
+    # only the open chunk is lost: at most chunk_size bytes and the message that filled it
+    assert 0 < lost <= KILLED_CHUNK + max(31 + len(m.data) for _t, m, _d in clean)
+    assert len(decoded) >= N_REPORTS  # most of it: several chunks were complete
+    meta = yaml.safe_load(metadata["rosbag2"]["serialized_metadata"])
+    assert meta["message_count"] == len(decoded) == summary.statistics.message_count
+
+
+@pytest.mark.parametrize("which", ["sigterm", "recovered"])
+@pytest.mark.ros
+def test_replay_republishes_the_same_bytes(recordings, recovered, tmp_path, which):
+    path = recovered[1] if which == "recovered" else recordings[which]
+    recorded = [(t, m.data.hex()) for t, m, _d in _read(path)[2]]
     env = _env(DOMAIN + 1)
-    total = N_REPORTS + N_QUEUE + 1
-    sub = _start([sys.executable, "-c", SUBSCRIBER, str(total)], tmp_path / "sub.log", env)
+    sub = _start([sys.executable, "-c", SUBSCRIBER, str(len(recorded))], tmp_path / "sub.log",
+                 env)
     try:
         _wait_for(tmp_path / "sub.log", "SUBSCRIBED", [sub])
-        play = subprocess.run([WMS, "replay", str(recordings["sigterm"]), "--rate", "5",
+        play = subprocess.run([WMS, "replay", str(path), "--rate", "5",
                                "--wait-for-subscribers", "1"], cwd=workspace.ROOT, env=env,
                               capture_output=True, text=True, timeout=30)  # fmt: skip
         assert play.returncode == 0, play.stderr
@@ -412,7 +559,6 @@ def test_replay_republishes_the_same_bytes(recordings, tmp_path):
             sub.kill()
             sub.wait()
     got = json.loads((tmp_path / "sub.log").read_text().splitlines()[-1])
-    recorded = [(t, m.data.hex()) for t, m, _d in _read(recordings["sigterm"])[2]]
     for topic in TYPES:
         assert [h for t, h in got if t == topic] == [h for t, h in recorded if t == topic], topic
 

@@ -3,11 +3,29 @@
 It keeps its own two FCFS queues from the reports' arrivals and its own dispatches
 (eq 10), checks them against the report's list of waiting tasks, and rebuilds them from
 that list after a missed report, a restart, or any disagreement. A duplicate report
-gets the decision already made for it.
+gets the decision already made for it. A report of slot 0 after a later one is a sim that
+started again (a killed sim restarts as a new warehouse): nothing of the old run carries
+over, so the new run is scheduled as a fresh graph would schedule it.
+
+A report the sim cannot have sent is refused (decide returns None, with the reason): no
+decision, no reward, nothing changes. Over DDS any peer can publish on `report`, and the
+message carries no sender, so these are the reports that would let one displace the sim's:
+- conflict: another report for the slot just decided, not equal to it (an equal one is a
+  duplicate);
+- out of sequence: a slot other than the next one (or 0), unless the sim's missed-slot
+  counter accounts for the slots skipped (reports lost or answered too late) or it continues
+  the report held back just before it (the sim really is there: it ran that slot idle);
+- contradiction: the next slot, but its waiting list disagrees with the decision just made
+  or its arrivals are tasks known before (the sim numbers tasks as they arrive), although
+  the sim's counters say it refused nothing and missed nothing.
+The sim's own stream never trips them; a spoofed report costs the sim at most one slot run
+idle. What still gets through: a forged report that is consistent and comes first (no
+message identifies its publisher in rclpy; the node counts the publishers on `report`).
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -56,34 +74,70 @@ class Scheduler:
         self.policy = policy
         self.on_reward = on_reward   # a learning policy's feedback, once per decided slot
         self.reward_cfg = reward_cfg
-        self.queues = TaskQueues(1)
-        self.last: Decision | None = None
-        self.dispatched = np.zeros((1, 2), np.int64)
         self.duplicates = 0
         self.gaps = 0
         self.resyncs = 0
+        self._new_run()
+
+    def _new_run(self) -> None:
+        """Forget the run: queue mirror, last decision, dispatches, episode statistics."""
+        self.queues = TaskQueues(1)
+        self.last: Decision | None = None
+        self.dispatched = np.zeros((1, 2), np.int64)
+        self._report: Report | None = None   # the report of the last decision
+        self._held: int | None = None        # the slot of a report refused out of sequence
         self._episode = -1
         self._queue_sum = 0.0
         self._episode_slots = 0
 
-    def decide(self, report: Report) -> tuple[Decision, list[tuple[str, str]]]:
-        """The decision for a report, and what is worth a log line as (code, text)."""
+    def decide(self, report: Report) -> tuple[Decision | None, list[tuple[str, str]]]:
+        """The decision for a report, or None when the report is refused (see the module
+        docstring); and what is worth a log line as (code, text)."""
         notes = []
-        if self.last is not None and report.slot == self.last.slot:
+        last, before = self.last, self._report
+        if last is not None and before is not None and report.slot == last.slot:
+            if not _same(report, before):
+                return None, [("conflict", f"report for slot {report.slot} refused: it differs "
+                                           "from the report of that slot already decided "
+                                           "(two publishers on report?)")]
             self.duplicates += 1
-            return self.last, [("duplicate", f"duplicate report for slot {report.slot}: "
-                                             "sent the same decision again")]
-        if self.last is not None and report.slot != self.last.slot + 1:
+            return last, [("duplicate", f"duplicate report for slot {report.slot}: "
+                                        "sent the same decision again")]
+        if last is not None and report.slot == 0:
+            notes.append(("sim_restart", f"report for slot 0 after slot {last.slot}: "
+                                         "the sim started again, a new run"))
+            self._new_run()
+        elif last is not None and before is not None and report.slot != last.slot + 1:
+            skipped = report.slot - last.slot - 1
+            continues_held = self._held is not None and report.slot == self._held + 1
+            missed_them = 0 < skipped <= report.missed_total - before.missed_total
+            if not (continues_held or missed_them):
+                self._held = report.slot
+                return None, [("out_of_sequence",
+                               f"report for slot {report.slot} refused: out of sequence after "
+                               f"slot {last.slot}, and the sim's missed slots do not account "
+                               "for it (adopted if the next report continues it)")]
             self.gaps += 1
-            notes.append(("gap", f"report for slot {report.slot} after slot {self.last.slot}: "
+            notes.append(("gap", f"report for slot {report.slot} after slot {last.slot}: "
                                  "reports missing or out of order"))
-        self.queues.push(np.zeros(len(report.arrivals.task_id), np.int64), *report.arrivals)
-        if not self._mirror_matches(report.waiting):
+        queues = copy.deepcopy(self.queues)
+        queues.push(np.zeros(len(report.arrivals.task_id), np.int64), *report.arrivals)
+        agrees = _mirror_matches(queues, report.waiting)
+        if (self.last is not None and before is not None and report.slot == self.last.slot + 1
+                and _counters(report) == _counters(before)
+                and not (agrees and _arrivals_new(report, before))):
+            return None, [("contradiction",
+                           f"report for slot {report.slot} refused: it contradicts the "
+                           f"decision for slot {self.last.slot}, which the sim reports "
+                           "neither refused nor missed (a spoofed report?)")]
+        if not agrees:
             if self.last is not None:
                 self.resyncs += 1
                 notes.append(("resync", "queue mirror disagrees with the report at slot "
                                         f"{report.slot}: rebuilt from its waiting list"))
-            self._rebuild(report.waiting)
+            queues = TaskQueues(1)
+            queues.push(np.zeros(len(report.waiting.task_id), np.int64), *report.waiting)
+        self.queues, self._report, self._held = queues, report, None
         reported = report.robots
         robots = RobotArrays(~reported.busy[None], reported.speed_mps[None],
                              reported.pick_place_s[None], reported.remaining_s[None],
@@ -113,13 +167,33 @@ class Scheduler:
         self._episode_slots += 1
         return episode, self._queue_sum / self._episode_slots
 
-    def _mirror_matches(self, waiting: Tasks) -> bool:
-        length = self.queues.length[0]
-        if not np.array_equal(length, kind_counts(waiting)[0]):
-            return False
-        heads = self.queues.peek(int(length.max()) if length.max() else 1)
-        return np.array_equal(heads.task_id[0][heads.valid[0]], waiting.task_id)
 
-    def _rebuild(self, waiting: Tasks) -> None:
-        self.queues = TaskQueues(1)
-        self.queues.push(np.zeros(len(waiting.task_id), np.int64), *waiting)
+def _mirror_matches(queues: TaskQueues, waiting: Tasks) -> bool:
+    length = queues.length[0]
+    if not np.array_equal(length, kind_counts(waiting)[0]):
+        return False
+    heads = queues.peek(int(length.max()) if length.max() else 1)
+    return np.array_equal(heads.task_id[0][heads.valid[0]], waiting.task_id)
+
+
+def _arrivals_new(report: Report, before: Report) -> bool:
+    """The sim numbers tasks as they arrive: a slot's arrivals are newer than every task
+    the report before it knew (waiting, in service or just completed)."""
+    known = np.concatenate([before.waiting.task_id, before.robots.task_id,
+                            before.completions.task_id])
+    arrivals = report.arrivals.task_id
+    return not len(arrivals) or int(arrivals.min()) > int(known.max(initial=0))
+
+
+def _counters(r: Report) -> tuple[int, int, int]:
+    """What the sim counts of the decisions it did not apply as sent."""
+    return r.rejected_total, r.missed_total, r.refused_decisions
+
+
+def _same(a, b) -> bool:
+    """Equal reports: every field, arrays element by element."""
+    if isinstance(a, tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b)
+    return bool(a == b)

@@ -16,6 +16,7 @@ COMMANDS = {
     "launch": "start a graph from a preset or graph file",
     "record": "record the graph's topics to MCAP, as rosbag2 does",
     "replay": "republish an MCAP recording, as `ros2 bag play` does",
+    "recover": "make a recording whose recorder was killed readable, as `mcap recover` does",
     "analyze": "queueing theory of a preset: mu_k, rho, eqs 1 and 6-8, the exact CTMC",
     "train": "train the PPO agents, federated (FedAvg) or each alone (DL)",
     "evaluate": "mean queue, reward, throughput, utilisation of a policy, with 95% CIs",

@@ -21,7 +21,9 @@ What rosbag2 Jazzy writes, and where we read it (ros2/rosbag2, jazzy branch):
   wrapper, QoS profiles nested as YAML lists.
 
 Our writer uses zstd chunk compression where the `zstandard` module is present (rosbag2's
-default is none; its `zstd_fast` preset is what we do), then lz4, then none.
+default is none; its `zstd_fast` preset is what we do), then lz4, then none. Each chunk goes
+to the OS as soon as it is closed, so a killed recorder loses only the chunk it had open;
+wms_tools.recording.recover makes such a file whole again.
 """
 
 from __future__ import annotations
@@ -45,6 +47,9 @@ METADATA_KEY = "serialized_metadata"
 METADATA_VERSION = 9
 STORAGE_IDENTIFIER = "mcap"
 RULE = "=" * 80
+
+#: what an MCAP file starts and, once closed, ends with
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 #: RMW_DURATION_INFINITE in nanoseconds (INT64_MAX): what the graph reports for "no limit".
 INFINITE_NS = 2**63 - 1
@@ -460,7 +465,9 @@ class BagWriter:
 
     `add_topic` once per topic, `write` per message, `close` at the end (writes the
     `rosbag2` metadata record and the summary; without it the file has no index).
-    Not thread-safe: call it from one thread (the recorder's executor thread).
+    `chunk_size` (uncompressed bytes) bounds what a kill loses: the open chunk; `flush`
+    closes it early. Not thread-safe: call it from one thread (the recorder's executor
+    thread).
     """
 
     path: Path
@@ -476,6 +483,8 @@ class BagWriter:
         self._writer = Writer(self._stream, chunk_size=self.chunk_size,
                               compression=best_compression())  # fmt: skip
         self._writer.start(profile=PROFILE, library="fed_wms recorder (rosbag2 mcap layout)")
+        self._stream.flush()
+        self._written = self._stream.tell()
         self._schemas: dict[str, int] = {}
         self.topics: dict[str, _Topic] = {}
         self.first_ns: int | None = None
@@ -483,15 +492,20 @@ class BagWriter:
         self.closed = False
 
     def add_topic(
-        self, name: str, type_name: str, offers: Sequence[Qos], type_hash: str = ""
+        self, name: str, type_name: str, offers: Sequence[Qos], type_hash: str = "",
+        definition: tuple[str, bytes] | None = None,
     ) -> int:
-        """Register a topic (its schema once per type); return its channel id."""
+        """Register a topic (its schema once per type); return its channel id. The schema
+        is `definition` (encoding, data) when given (a recovered file keeps its own), else
+        found on the prefixes (message_definition)."""
         if name in self.topics:
             return self.topics[name].channel_id
         if type_name not in self._schemas:
-            encoding, text = message_definition(type_name, self.prefixes)
+            if definition is None:
+                encoding, text = message_definition(type_name, self.prefixes)
+                definition = encoding, text.encode()
             self._schemas[type_name] = self._writer.register_schema(
-                name=type_name, encoding=encoding, data=text.encode()
+                name=type_name, encoding=definition[0], data=definition[1]
             )
         metadata = {"offered_qos_profiles": qos_profiles_yaml(offers), "topic_type_hash": type_hash}
         channel_id = self._writer.register_channel(
@@ -502,14 +516,31 @@ class BagWriter:
                                                             type_hash, 0))  # fmt: skip
         return channel_id
 
-    def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+    def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int,
+              sequence: int | None = None) -> None:
+        """One message; its sequence counts per channel from 1 unless given (recovery
+        keeps the recorded one): rclpy gives no per-topic sequence of its own."""
         t = self.topics[topic]
-        t.sequence += 1  # per channel, from 1: rclpy gives no per-topic sequence of its own
+        t.sequence = t.sequence + 1 if sequence is None else sequence
         t.count += 1
         self._writer.add_message(channel_id=t.channel_id, log_time=log_time_ns, data=data,
                                  publish_time=publish_time_ns, sequence=t.sequence)  # fmt: skip
         self.first_ns = log_time_ns if self.first_ns is None else min(self.first_ns, log_time_ns)
         self.last_ns = log_time_ns if self.last_ns is None else max(self.last_ns, log_time_ns)
+        if self._stream.tell() != self._written:
+            # the writer closed a chunk: hand it to the OS now, not when Python's buffer
+            # fills, so a killed process loses only the chunk still open
+            self._stream.flush()
+            self._written = self._stream.tell()
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """A metadata record besides `rosbag2` (which close writes)."""
+        self._writer.add_metadata(name, dict(data))
+
+    def flush(self) -> None:
+        """Close the open chunk now and hand it to the OS (nothing when it is empty)."""
+        self._writer.flush()
+        self._written = self._stream.tell()
 
     @property
     def message_count(self) -> int:
@@ -568,13 +599,21 @@ def open_recording(path: str | os.PathLike) -> Recording:
     from mcap.reader import make_reader
 
     path = Path(path)
+    killed = f"{path}: no footer and index: its recorder did not close it (killed?); " \
+             "./wms recover makes it readable"
     try:
         with open(path, "rb") as stream:
+            if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                raise RecordingError(f"{path}: not an MCAP file (no MCAP magic)")
+            stream.seek(-len(MCAP_MAGIC), os.SEEK_END)
+            if stream.read() != MCAP_MAGIC:  # a closed file ends with it too
+                raise RecordingError(killed)
+            stream.seek(0)
             reader = make_reader(stream)
             header = reader.get_header()
             summary = reader.get_summary()
             if summary is None:
-                raise RecordingError(f"{path}: no summary (not closed cleanly?)")
+                raise RecordingError(killed)
             metadata = None
             for record in reader.iter_metadata():
                 if record.name == METADATA_NAME and METADATA_KEY in record.metadata:

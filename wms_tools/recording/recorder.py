@@ -4,8 +4,18 @@ Parameters: `output` (file; default runs/<UTC time>/recording.mcap under the wor
 directory; an existing file is never overwritten), `topics` (names; empty: every topic but
 ROS internals: /rosout, /parameter_events, hidden, action and service-event topics),
 `discovery_period_s` (0.5), `expect_topics` (0: the length of `topics`; with neither, the
-first discovery round). Once that many topics are subscribed it logs
-`recorder.ready: recording N topics: ...`, so a launcher can wait for it.
+first discovery round; once that many topics are subscribed it logs `recorder.ready:
+recording N topics: ...`, so a launcher can wait for it), `chunk_size` (bytes of messages
+per MCAP chunk, 1 MiB) and `flush_period_s` (1.0: close the open chunk at least this
+often; 0: by size only).
+
+A recorder killed (SIGKILL, a crash) leaves a file without summary and index that
+`./wms recover` makes whole; what it loses is the chunk it had open: at most `chunk_size`
+bytes of messages, and at most `flush_period_s` of them. Smaller chunks lose less
+and cost compression (zstd works per chunk) and index (one entry per chunk and one
+message index per topic and chunk). The paper's three warehouses write about 1.2 KB a
+slot each: a lockstep run fills 1 MiB in seconds, a realtime one (slot_s 5 s) in about
+25 minutes, hence the flush period.
 
 A topic is subscribed once it has a publisher, raw, with rosbag2's request QoS (reliable
 unless a publisher is best effort, transient_local when all publishers are, which brings
@@ -84,15 +94,24 @@ class Recorder(Node):
         self.declare_parameter("topics", topics or Parameter.Type.STRING_ARRAY)
         self.declare_parameter("discovery_period_s", 0.5)
         self.declare_parameter("expect_topics", expect_topics)
+        self.declare_parameter("chunk_size", bag.BagWriter.chunk_size)
+        self.declare_parameter("flush_period_s", 1.0)
         try:
             names = self.get_parameter("topics").value
         except ParameterUninitializedException:  # an empty list has no type: it stays unset
             names = []
         self.only = {n if n.startswith("/") else "/" + n for n in names}
         self.expect = self.get_parameter("expect_topics").value or len(self.only)
+        chunk_size = self.get_parameter("chunk_size").value
+        flush_s = self.get_parameter("flush_period_s").value
+        if chunk_size < 1 or flush_s < 0:
+            raise bag.RecordingError(f"chunk_size must be >= 1 and flush_period_s >= 0, got "
+                                     f"{chunk_size} and {flush_s}")
         path = Path(self.get_parameter("output").value)
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.bag = bag.BagWriter(path)  # FileExistsError when it is there already
+        self.bag = bag.BagWriter(path, chunk_size=chunk_size)  # FileExistsError if it exists
+        if flush_s > 0:
+            self.create_timer(flush_s, self.bag.flush)
         self.skipped: set[str] = set()
         self.ready = False
         self.create_timer(self.get_parameter("discovery_period_s").value, self.discover)
