@@ -1,11 +1,15 @@
 """The main() of every node: rclpy up, run, down, and the exit code the launcher reads.
 
-run_node serves the nodes that stop where they are on Ctrl-C or SIGTERM; run_until_signal
-serves those that must finish their work first (the recorder closes its MCAP, replay lets
-reliable readers take the tail)."""
+run_node serves the nodes that stop where they are on Ctrl-C or SIGTERM (rclpy's signal
+handlers shut the context down, which ends their spin); run_until_signal serves those that
+must finish their work first (the recorder closes its MCAP, replay lets reliable readers
+take the tail). Both go through one core, _main: bad ROS arguments (a malformed
+--params-file) or configuration exit 2 with one line "name: reason", giving up waiting
+(TimeoutError) 1, Ctrl-C and SIGTERM 0, and rclpy is shut down once, by shutdown()."""
 
 from __future__ import annotations
 
+import re
 import signal
 import sys
 import threading
@@ -13,47 +17,81 @@ from collections.abc import Callable
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerOptions
+from rclpy.utilities import remove_ros_args
 
 from sim_warehouse.config import ConfigError
 
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+
+_shutdown_lock = threading.Lock()
+# rcl's errors end in the C source locations they passed through: no use to a user
+_C_LOCATION = re.compile(r",? at \S+\.c:\d+")
+
 
 def run_node(name: str, body: Callable[[], None], args=None) -> int:
-    """rclpy.init, body(), shutdown. Exit 2 with one line for bad configuration, 1 when the
-    node gave up waiting (TimeoutError), 0 otherwise (Ctrl-C and SIGTERM included)."""
-    rclpy.init(args=args)
-    try:
-        body()
-        return 0
-    except ConfigError as e:
-        print(f"{name}: {e}", file=sys.stderr)
-        return 2
-    except TimeoutError as e:
-        print(f"{name}: {e}", file=sys.stderr)
-        return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
-    finally:
-        rclpy.try_shutdown()
+    """rclpy.init, body(), shutdown. Exit 2 with one line for bad arguments or
+    configuration, 1 when the node gave up waiting (TimeoutError), 0 otherwise (Ctrl-C and
+    SIGTERM included)."""
+    return _main(name, body, args, SignalHandlerOptions.ALL)
 
 
 def run_until_signal(name: str, body: Callable[[threading.Event], int | None], args=None,
                      errors: tuple[type[Exception], ...] = ()) -> int:
     """rclpy.init without its signal handlers: SIGINT and SIGTERM set the event that
     body(stop) watches, so the body ends its work cleanly. Exit 2 with one line
-    "name: reason" for an exception of `errors` (bad options or input), body's code (None:
-    0) otherwise."""
+    "name: reason" for bad arguments or configuration or an exception of `errors` (bad
+    options or input), body's code (None: 0) otherwise."""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    return _main(name, lambda: body(stop), args, SignalHandlerOptions.NO, errors)
+
+
+def _main(name: str, body: Callable[[], int | None], args, handlers: SignalHandlerOptions,
+          errors: tuple[type[Exception], ...] = ()) -> int:
+    """Both mains: init, body, the exit code, and shutdown whatever happened."""
+    usage_errors: tuple[type[Exception], ...] = (ConfigError, *errors)
     try:
-        rc = body(stop)
-        return 0 if rc is None else rc
-    except errors as e:
+        _init(args, handlers)
+        rc = body()
+        return EXIT_OK if rc is None else rc
+    except usage_errors as e:
         print(f"{name}: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except TimeoutError as e:
+        print(f"{name}: {e}", file=sys.stderr)
+        return EXIT_FAILURE
     except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
+        return EXIT_OK
     finally:
-        rclpy.try_shutdown()
+        shutdown()
+
+
+def _init(args, handlers: SignalHandlerOptions) -> None:
+    """rclpy.init; ConfigError of one line for bad ROS arguments. rcl's own parser checks
+    them first: rcl_init would also log a line of its own before raising."""
+    try:
+        remove_ros_args(args)
+    except _rclpy.RCLInvalidROSArgsError as e:
+        reason = _C_LOCATION.sub("", str(e)).removeprefix("Failed to parse ROS arguments: ")
+        raise ConfigError(f"bad ROS arguments: {reason}") from None
+    rclpy.init(args=args, signal_handler_options=handlers)
+
+
+def shutdown() -> None:
+    """Shut rclpy's default context down unless it is down already; idempotent, and safe
+    against a shutdown by another thread.
+
+    rclpy.try_shutdown checks ok() and then shuts down, not atomically: rclpy's signal
+    handler shuts the context down from a thread of its own (Ctrl-C, SIGTERM), and when
+    that lands between the check and the shutdown, rcl raises "rcl_shutdown already
+    called". Whoever came first, the context is down, which is all we want."""
+    with _shutdown_lock:
+        try:
+            rclpy.try_shutdown()
+        except _rclpy.RCLError:
+            if rclpy.ok():
+                raise
+            rclpy.try_shutdown()   # a no-op now, but rclpy forgets the shut-down context

@@ -12,7 +12,8 @@ from __future__ import annotations
 import itertools
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -285,17 +286,54 @@ def preset_path(name_or_path: str | Path) -> Path:
     return p
 
 
+def read_yaml(path: str | Path, what: str = "preset"):
+    """The document of a YAML file; ConfigError of one line "what: 'path': problem" when it
+    cannot be read, is not UTF-8 (as ROS parameter files must be) or is malformed YAML."""
+    path = Path(path)
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        problem = e.strerror or str(e)
+    except UnicodeDecodeError as e:
+        problem = f"not UTF-8 text (byte {e.object[e.start]:#04x} at offset {e.start})"
+    except yaml.YAMLError as e:
+        problem = f"malformed YAML: {_yaml_problem(e)}"
+    raise ConfigError(f"{what}: {str(path)!r}: {problem}")
+
+
+def _yaml_problem(e: yaml.YAMLError) -> str:
+    """PyYAML's error in one line: the problem and where (its own text spans lines)."""
+    if isinstance(e, yaml.MarkedYAMLError) and e.problem_mark is not None:
+        mark = e.problem_mark
+        return f"{e.problem or e.context} (line {mark.line + 1}, column {mark.column + 1})"
+    return " ".join(str(e).split())
+
+
+def _section_params(path: Path, doc: dict, section) -> dict:
+    """The flat ros__parameters of one section; ConfigError if it is not shaped like a
+    ROS parameter file's section."""
+    body = doc.get(section) or {}
+    params = (body.get("ros__parameters") or {}) if isinstance(body, dict) else None
+    if not isinstance(params, dict):
+        raise ConfigError(f"preset: {str(path)!r}: {section}: expected a mapping "
+                          "ros__parameters: {name: value, ...}")
+    return _flatten(params)
+
+
 def preset_params(name_or_path: str | Path) -> dict[int, dict]:
     """Flat parameters per warehouse id, shared section merged under each warehouse's own."""
     path = preset_path(name_or_path)
-    doc = yaml.safe_load(path.read_text()) or {}
-    shared = _flatten(doc.get("/**", {}).get("ros__parameters", {}))
+    doc = read_yaml(path) or {}
+    if not isinstance(doc, dict):
+        raise ConfigError(f"preset: {str(path)!r}: expected sections /** and "
+                          f"/warehouse_<m>/**, not a {type(doc).__name__}")
+    shared = _section_params(path, doc, "/**")
     out = {}
-    for section, body in doc.items():
+    for section in doc:
         m = _SECTION.match(str(section))
         if m:
             m_id = int(m.group(1))
-            own = _flatten((body or {}).get("ros__parameters", {}))
+            own = _section_params(path, doc, section)
             if own.get("warehouse_id", m_id) != m_id:
                 raise ConfigError(f"{section}: warehouse_id: {own['warehouse_id']!r}: "
                                   f"differs from the section's warehouse {m_id}")
@@ -305,6 +343,21 @@ def preset_params(name_or_path: str | Path) -> dict[int, dict]:
     return dict(sorted(out.items()))
 
 
+@contextmanager
+def in_preset(path: str | Path, warehouse_id: int) -> Iterator[None]:
+    """A ConfigError raised inside also names the preset file and the warehouse (after the
+    key and value it starts with)."""
+    try:
+        yield
+    except ConfigError as e:
+        raise ConfigError(f"{e} (preset {str(path)!r}, warehouse_{warehouse_id})") from None
+
+
 def load_preset(name_or_path: str | Path) -> list[WarehouseConfig]:
     """The warehouses of a preset, in warehouse-id order."""
-    return [WarehouseConfig.from_params(p) for p in preset_params(name_or_path).values()]
+    path = preset_path(name_or_path)
+    cfgs = []
+    for m, params in preset_params(path).items():
+        with in_preset(path, m):
+            cfgs.append(WarehouseConfig.from_params(params))
+    return cfgs

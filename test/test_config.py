@@ -107,6 +107,21 @@ def test_unknown_preset_names_the_preset_and_the_known_ones(tmp_path):
     assert "\n" not in str(err.value) and "warehouse" in str(err.value)
 
 
+@pytest.mark.parametrize("content, problem", [
+    (b"/**:\n  ros__parameters: {slot_s: [5.0,\n", "malformed YAML"),
+    (b"/**:\n  ros__parameters: {slot_s: 5.0}  # caf\xe9\n", "not UTF-8"),
+    (b"- /warehouse_1/**\n", "not a list"),
+    (b"/warehouse_1/**:\n  ros__parameters: 3\n", "ros__parameters"),
+], ids=["malformed", "not_utf8", "a_list", "a_scalar_section"])
+def test_an_unreadable_preset_file_is_a_one_line_error_naming_it(tmp_path, content, problem):
+    f = tmp_path / "bad.yaml"
+    f.write_bytes(content)
+    with pytest.raises(ConfigError) as err:
+        load_preset(f)
+    assert "\n" not in str(err.value) and str(f) in str(err.value), err.value
+    assert problem in str(err.value), err.value
+
+
 def test_bad_value_inside_a_preset_file_is_a_config_error(tmp_path):
     f = tmp_path / "bad.yaml"
     f.write_text("/**:\n  ros__parameters:\n    slot_s: -1.0\n"
@@ -114,6 +129,7 @@ def test_bad_value_inside_a_preset_file_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError) as err:
         load_preset(f)
     _one_line_naming(err.value, "slot_s", -1.0)
+    assert str(f) in str(err.value) and "warehouse_1" in str(err.value)
 
 
 # Scalars where lists belong ---------------------------------------------------------------

@@ -21,7 +21,9 @@ def parser() -> argparse.ArgumentParser:
         epilog="A preset (config/<name>.yaml) gives a sim_warehouse and a wms_scheduler per\n"
                "warehouse, in namespace /warehouse_<m>, and a recorder. A graph file (.yaml with\n"
                "'nodes:') lists nodes explicitly. Files land in runs/<UTC time>/: recording.mcap\n"
-               "and logs/<node>.log. Ctrl-C stops every node; exit 1 if a node died.")
+               "and logs/<node>.log. A preset's node parameters are checked before any node\n"
+               "starts: a bad value is exit 2 with one line. Ctrl-C stops every node; exit 1 if\n"
+               "a node died.")
     p.add_argument("graph", help="preset name (paper, paper_heavy) or graph/preset .yaml file")
     p.add_argument("--slots", type=int, default=0,
                    help="stop after this many slots (0: run until Ctrl-C)")
@@ -45,15 +47,17 @@ def parser() -> argparse.ArgumentParser:
 
 
 def build(args) -> tuple[list[graph.NodeSpec], Path]:
-    out = args.out or new_run_dir()
-    out.mkdir(parents=True, exist_ok=True)
-    path = Path(args.graph)
-    if path.suffix in (".yaml", ".yml") and path.exists() and "nodes" in path.read_text():
-        return graph.load_graph_file(path), out
+    if graph.is_graph_file(Path(args.graph)):
+        nodes = graph.load_graph_file(Path(args.graph))
+        out = args.out or new_run_dir()
+        out.mkdir(parents=True, exist_ok=True)
+        return nodes, out
     if args.slots < 0:
         raise ConfigError(f"--slots: {args.slots}: must be >= 0")
     if not args.speedup > 0:
         raise ConfigError(f"--speedup: {args.speedup}: must be > 0")
+    out = args.out or new_run_dir()
+    out.mkdir(parents=True, exist_ok=True)
     record = None if args.no_record else out / "recording.mcap"
     learn = None
     if args.mode != "heuristic":
@@ -67,12 +71,13 @@ def build(args) -> tuple[list[graph.NodeSpec], Path]:
             keys = out / "keys"
             names = ["fed_server", *(f"warehouse_{m}" for m in preset_params(args.graph))]
             create_keys(keys, names, force=False)
-            print(f"wms launch: new keys for this run in {keys}", file=sys.stderr)
         learn = graph.LearnOptions(out, args.seed, args.rollout_steps, args.local_epochs,
                                    args.m_bar, keys)
     nodes = graph.graph_from_preset(args.graph, slots=args.slots, policy=args.policy,
                                     record=record, lockstep=not args.realtime,
                                     speedup=args.speedup, mode=args.mode, learn=learn)
+    if args.mode == "fl" and args.keys is None:
+        print(f"wms launch: new keys for this run in {out / 'keys'}", file=sys.stderr)
     return nodes, out
 
 

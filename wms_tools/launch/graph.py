@@ -1,7 +1,9 @@
 """Graphs of nodes and the supervisor that runs them (what `ros2 launch` does for us).
 
 A graph is a list of :class:`NodeSpec`. `graph_from_preset` builds the paper graph (a
-sim and a WMS per warehouse, one recorder); a graph file is YAML of the same fields:
+sim and a WMS per warehouse, one recorder) and checks every node's parameters as the node
+will at start-up, so a bad value is a ConfigError before any node starts; a graph file is
+YAML of the same fields:
 
     nodes:
       - {name: sim_1, executable: sim_warehouse, namespace: /warehouse_1,
@@ -23,9 +25,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
-from sim_warehouse.config import ConfigError, WarehouseConfig, preset_params, preset_path
+from sim_warehouse.config import (
+    ConfigError,
+    WarehouseConfig,
+    in_preset,
+    preset_params,
+    preset_path,
+    read_yaml,
+)
 from wms_tools.launch import workspace
 
 PACKAGE = "fed_wms"
@@ -87,7 +94,7 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
     path = preset_path(preset)
     params = preset_params(path)
     nodes = []
-    for m in params:
+    for m, preset_values in params.items():
         ns = f"/warehouse_{m}"
         sim = {"max_slots": slots, "lockstep": lockstep, "realtime_speedup": speedup,
                "wait_for_recorder": record is not None}
@@ -100,6 +107,8 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
                     "ppo.rollout_steps": learn.rollout_steps}
         if mode == "fl":
             wms |= {"fed.enabled": True, "fed.keys_dir": str(learn.keys_dir or "")}
+        with in_preset(path, m):   # the WMS reads every value the sim reads, and more
+            check_wms_params(preset_values | wms, federated=mode == "fl")
         nodes.append(NodeSpec("sim_warehouse", "sim_warehouse", ns, str(path), sim,
                               until_done=True))
         nodes.append(NodeSpec("wms_scheduler", "wms_scheduler", ns, str(path), wms))
@@ -124,20 +133,65 @@ def fed_server_node(params: dict[int, dict], learn: LearnOptions) -> NodeSpec:
     observations = {p.get("observation", "paper") for p in params.values()}
     if len(observations) != 1:
         raise ConfigError(f"--mode fl: observations {sorted(observations)} differ")
-    return NodeSpec("fed_server", "fed_server", "/", None, {
+    node = NodeSpec("fed_server", "fed_server", "/", None, {
         "warehouses": list(params), "n_robots": next(iter(fleets.values())),
         "observation": observations.pop(), "init_seed": learn.seed,
         "fed.seed": learn.seed, "fed.local_epochs": learn.local_epochs,
         "fed.m_bar": learn.m_bar or len(params),
         "checkpoint": str(learn.out / "fed_server.pt"),
         "keys_dir": str(learn.keys_dir or "")})
+    check_fed_server_params(node.parameters)
+    return node
+
+
+# A node that refuses its parameters exits 2 with the reason in its log, and the launch
+# fails with exit 1 after the other nodes started; these run the nodes' own start-up checks
+# first, so a bad value is one line and exit 2 before any node starts. They import torch:
+# only when a preset's graph is built.
+def check_wms_params(params: dict, federated: bool) -> None:
+    """What wms_scheduler/node.py checks at start-up: its warehouse, reward and policy
+    (a checkpoint to resume or act from is loaded). ConfigError."""
+    from wms_scheduler.policy_factory import POLICY_PARAMS, make_wms_policy
+    from wms_scheduler.reward import RewardConfig
+
+    cfg = WarehouseConfig.from_params(params)
+    default = RewardConfig()
+    try:
+        RewardConfig(params.get("reward.kind", default.kind),
+                     float(params.get("reward.k1", default.k1)),
+                     float(params.get("reward.k2", default.k2)))
+    except (ValueError, TypeError) as e:
+        raise ConfigError(str(e)) from None
+    make_wms_policy({k: params.get(k, d) for k, d in POLICY_PARAMS.items()}, cfg,
+                    federated=federated)
+
+
+def check_fed_server_params(params: dict) -> None:
+    """What fed_server/node.py's make_core checks at start-up (keys and a checkpoint to
+    resume from are loaded). ConfigError."""
+    from fed_server.server_params import ServerParams
+    from wms_scheduler.federated import server_initial_model
+
+    try:
+        ServerParams.from_params(params).core(*server_initial_model(params))
+    except ConfigError as e:
+        raise ConfigError(f"fed_server: {e}") from None
+
+
+def is_graph_file(path: Path) -> bool:
+    """A .yaml file with a top-level `nodes:` (a preset has sections instead); ConfigError
+    if it is no readable YAML."""
+    if path.suffix not in (".yaml", ".yml") or not path.exists():
+        return False
+    doc = read_yaml(path, "graph or preset")
+    return isinstance(doc, dict) and "nodes" in doc
 
 
 def load_graph_file(path: Path) -> list[NodeSpec]:
+    doc = read_yaml(path, "graph file")
     try:
-        doc = yaml.safe_load(Path(path).read_text())
         return [NodeSpec(**n) for n in doc["nodes"]]
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as e:
+    except (KeyError, TypeError) as e:
         raise ConfigError(f"graph file {str(path)!r}: {e}") from None
 
 
