@@ -2,7 +2,8 @@
 
     client = FedClient(m, Architecture.of(arrays, architecture_id), key=load_key(...),
                        server_key=load_public_key("keys/fed_server.pub"))
-    # /fed/round: if m in announcement.selected, train Omega local epochs, then
+    # /fed/round: take it only if client.check_round(ann, rounds, now) is None; then,
+    # if m in announcement.selected, train Omega local epochs, then
     update = client.make_update(arrays, announcement.round, sample_count)   # publish
     # /fed/global_weights:
     if client.accept_global(msg) is None:
@@ -20,8 +21,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fed_server.aggregation import RULES
+from fed_server.client_rounds import ClientRounds
+from fed_server.rounds import RoundAnnouncement
 from fed_server.signing import SigningKey, VerifyKey
 from fed_server.validation import (
+    ANNOUNCEMENT_CODES,
+    MAX_DEADLINE_S,
+    MAX_LOCAL_EPOCHS,
+    MAX_SELECTED,
     REJECTION_CODES,
     Rejection,
     check_authentic,
@@ -49,10 +57,10 @@ def check_global(msg: ModelWeights, architecture: Architecture, server_key: Veri
     """The first reason to refuse a global model, or None to load it.
 
     Checks in order: oversized (``max_bytes`` None: one model plus 64 KiB), sender
-    (must be "fed_server"), unsigned / unknown_key / digest / bad_signature against
-    ``server_key`` (None: digest only), stale_round (version below ``min_round``: pass the
-    version you hold + 1 to refuse replays of old models), architecture, tensors,
-    non_finite.
+    (must be "fed_server"), stale_round (version below ``min_round``: pass the version you
+    hold + 1 to refuse replays of old models; before the digest, so a replay costs no
+    hashing), unsigned / unknown_key / digest / bad_signature against ``server_key``
+    (None: digest only), architecture, tensors, non_finite.
     """
     def no(code: str, text: str) -> Rejection:
         return Rejection(code, text, msg.sender, msg.round)
@@ -62,15 +70,47 @@ def check_global(msg: ModelWeights, architecture: Architecture, server_key: Veri
         return no("oversized", f"{msg.nbytes()} bytes, limit {limit}")
     if msg.sender != SERVER_SENDER:
         return no("sender", f"global weights from {msg.sender[:100]!r}, not {SERVER_SENDER}")
-    # bound to the sender whatever the .pub file called it: only this key may sign
-    keys = None if server_key is None else {
-        server_key.key_id: VerifyKey(SERVER_SENDER, server_key.public)}
-    found = check_authentic(msg, keys, no)
-    if found is not None:
-        return found
     if msg.round < min_round:
         return no("stale_round", f"version {msg.round}, already at {min_round - 1}")
+    found = check_authentic(msg, _server_keys(server_key), no)
+    if found is not None:
+        return found
     return check_model(msg, architecture)
+
+
+def check_announcement(ann: RoundAnnouncement, server_key: VerifyKey | None,
+                       now: float) -> Rejection | None:
+    """The first reason to refuse a round announcement, or None.
+
+    The cheap checks first: local_epochs in 1..MAX_LOCAL_EPOCHS; selected 1..MAX_SELECTED
+    ids, sorted, unique; aggregation a rule of :mod:`fed_server.aggregation`; deadline after
+    ``now`` (the caller's wall clock, as the server's) and at most MAX_DEADLINE_S after
+    it; then unsigned / unknown_key / digest / bad_signature against ``server_key``
+    (None: digest only). Whether the round is news to this warehouse is
+    :meth:`ClientRounds.stale`.
+    """
+    def no(code: str, text: str) -> Rejection:
+        return Rejection(code, text, SERVER_SENDER, ann.round)
+
+    if not 1 <= ann.local_epochs <= MAX_LOCAL_EPOCHS:
+        return no("local_epochs", f"local_epochs {ann.local_epochs}, expected 1.."
+                  f"{MAX_LOCAL_EPOCHS}")
+    s = ann.selected
+    if not 1 <= len(s) <= MAX_SELECTED or any(a >= b for a, b in zip(s, s[1:])):
+        return no("selected", f"selected {list(s[:10])}{'...' if len(s) > 10 else ''}: "
+                  "expected sorted, unique warehouse ids, at least one")
+    if ann.aggregation not in RULES:
+        return no("aggregation", f"aggregation {ann.aggregation[:100]!r}")
+    if not now < ann.deadline <= now + MAX_DEADLINE_S:
+        return no("deadline", f"deadline {ann.deadline - now:+.3f} s from now, expected "
+                  f"in (0, {MAX_DEADLINE_S:.0f}]")
+    return check_authentic(ann, _server_keys(server_key), no)
+
+
+def _server_keys(server_key: VerifyKey | None) -> dict[str, VerifyKey] | None:
+    # bound to the sender whatever the .pub file called it: only this key may sign
+    return None if server_key is None else {
+        server_key.key_id: VerifyKey(SERVER_SENDER, server_key.public)}
 
 
 @dataclass
@@ -86,6 +126,10 @@ class FedClient:
     version: int | None = None
     """version of the last global model accepted"""
     rejected: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REJECTION_CODES, 0))
+    """global models refused, by code"""
+    rejected_rounds: dict[str, int] = field(
+        default_factory=lambda: dict.fromkeys(ANNOUNCEMENT_CODES, 0))
+    """round announcements refused, by code"""
 
     def make_update(self, arrays: Mapping[str, np.ndarray], round: int,
                     sample_count: int) -> ModelWeights:
@@ -102,3 +146,14 @@ class FedClient:
             return rejection
         self.version = msg.round
         return None
+
+    def check_round(self, ann: RoundAnnouncement, rounds: ClientRounds,
+                    now: float) -> Rejection | None:
+        """check_announcement, then whether ``rounds`` (this warehouse's) should take it
+        given the version held; None: the caller passes it to ``rounds.announce``; else
+        the Rejection, counted."""
+        rejection = (check_announcement(ann, self.server_key, now)
+                     or rounds.stale(ann, self.version))
+        if rejection is not None:
+            self.rejected_rounds[rejection.code] += 1
+        return rejection

@@ -5,10 +5,11 @@ One warehouse, as the WMS node (wms_scheduler/node_federation.py), the in-proces
 (wms_scheduler/federated.py) and the federation benchmark drive it:
 
     rounds = ClientRounds(m)
-    resend = rounds.announce(ann)        # each /fed/round: an update to publish again, or None
-    sync = rounds.epoch_done()           # after each local epoch: None, or the round's end
+    if rounds.stale(ann, version) is None:  # each /fed/round; version: the global held
+        resend = rounds.announce(ann)       # an update to publish again, or None
+    sync = rounds.epoch_done()          # after each local epoch: None, or the round's end
     if sync is not None and sync.selected:
-        publish(rounds.send(update))     # update.round == sync.round
+        publish(rounds.send(update))    # update.round == sync.round
         # wait for a global model g with sync.takes(g.round), load it
     # then wait until rounds.announced(sync.next_round), and train on
 
@@ -19,6 +20,14 @@ it held (n or older) is not that model. Not selected, it trains on with its own 
 When round n is announced again after its update was sent (the server restarted inside the
 round and lost the updates of it), the same update is sent again.
 
+Which announcements to take (:meth:`ClientRounds.stale`): holding version v, rounds before
+v are over (v was aggregated from round v - 1), and an announcement must be newer than the
+one taken: a later round, or the same round with a later deadline (a restarted server's
+new deadline). A replayed genuine announcement is neither, so it is refused and changes
+nothing (no resend). Later rounds are taken however far ahead: a round without updates
+keeps the version (fed_server.rounds), so the round may run ahead of it by any number; a
+forged far round is the signature's to refuse (fed_server.client.check_announcement).
+
 No clock and no waiting here: the caller waits, on threads (ROS) or not at all (in process).
 """
 
@@ -27,7 +36,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from fed_server.rounds import RoundAnnouncement
-from fed_server.weights import ModelWeights
+from fed_server.validation import Rejection
+from fed_server.weights import SERVER_SENDER, ModelWeights
 
 
 @dataclass(frozen=True)
@@ -69,9 +79,24 @@ class ClientRounds:
         self.sent: ModelWeights | None = None
         """the last update sent (sent again if its round is announced again)"""
 
+    def stale(self, ann: RoundAnnouncement, version: int | None) -> Rejection | None:
+        """stale_round when a warehouse holding global ``version`` (None: none yet) must
+        not take ``ann`` (module docstring), else None."""
+        held = 0 if version is None else version
+        last = self.announcement
+        if ann.round < held:
+            text = f"round {ann.round} is over: version {held} holds round {held - 1}"
+        elif last is not None and (ann.round, ann.deadline) <= (last.round, last.deadline):
+            text = (f"round {ann.round} (deadline {ann.deadline:.3f}) is no newer than round "
+                    f"{last.round} (deadline {last.deadline:.3f}), taken")
+        else:
+            return None
+        return Rejection("stale_round", text, SERVER_SENDER, ann.round)
+
     def announce(self, ann: RoundAnnouncement) -> ModelWeights | None:
-        """Take an announcement; the update to send again when it re-announces the round
-        of the last update sent and selects this warehouse, else None."""
+        """Take an announcement (one that :meth:`stale` does not refuse); the update to
+        send again when it re-announces the round of the last update sent and selects
+        this warehouse, else None."""
         self.announcement = ann
         if (self.sent is not None and self.sent.round == ann.round
                 and self.warehouse_id in ann.selected):

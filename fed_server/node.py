@@ -1,13 +1,13 @@
 """fed_server node: the federated server of paper Alg. 2 on ROS 2.
 
 A timer drives :class:`fed_server.rounds.FedServerCore` on wall-clock time: it announces
-round n on `/fed/round` (FedRound, latched), takes the selected warehouses' updates from
-`/fed/local_weights` (ModelWeights), and when every selected warehouse answered or the
-deadline passed, publishes the aggregate on `/fed/global_weights` (latched, signed),
-checkpoints, and announces round n + 1 once the readers of the global have acknowledged
-it (at most ACK_WAIT_S), so a WMS holds the new model before it hears of the next round.
-`/fed/status` (std_msgs/String, latched) carries ``core.status()`` as JSON after every
-announcement, update and round.
+round n on `/fed/round` (FedRound, latched, signed as the global is), takes the selected
+warehouses' updates from `/fed/local_weights` (ModelWeights), and when every selected
+warehouse answered or the deadline passed, publishes the aggregate on
+`/fed/global_weights` (latched, signed), checkpoints, and announces round n + 1 once the
+readers of the global have acknowledged it (at most ACK_WAIT_S), so a WMS holds the new
+model before it hears of the next round. `/fed/status` (std_msgs/String, latched) carries
+``core.status()`` as JSON after every announcement, update and round.
 
 The initial model (version 0) is a fresh ``PPO(observation_size(observation, n_robots),
 [3] * n_robots, PPOConfig(seed=init_seed, network=network))``, so every WMS starts from the
@@ -38,7 +38,7 @@ from fed_server.server_params import FED_PARAMS, SERVER_PARAMS, ServerParams
 from fed_server.validation import default_max_bytes
 from fed_server.weights import warehouse_sender
 from ros_adapters import qos
-from ros_adapters.convert_fed import msg_to_weights, round_to_msg, weights_to_msg
+from ros_adapters.convert_fed import check_fits, msg_to_weights, round_to_msg, weights_to_msg
 from ros_adapters.node_main import run_node
 from ros_adapters.once_logger import OnceLogger
 from ros_adapters.params import declare, validate_on_set
@@ -58,6 +58,7 @@ def make_core(p: dict) -> FedServerCore:
     server = ServerParams.from_params(p)
     torch.set_num_threads(1)  # only builds the initial model; the cores are shared
     architecture, initial_weights = server_initial_model(p)
+    check_fits(architecture)  # the wire format's bound (ModelWeights.msg)
     return server.core(architecture, initial_weights)
 
 

@@ -34,25 +34,28 @@ announcement of a round again, with a new deadline).
 
 from __future__ import annotations
 
-import io
-import json
+import hashlib
 import os
+import struct
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
 from fed_server.aggregation import aggregate, check_rule
 from fed_server.signing import SigningKey, VerifyKey
 from fed_server.validation import (
+    MAX_DEADLINE_S,
+    MAX_LOCAL_EPOCHS,
+    MAX_SELECTED,
     REJECTION_CODES,
     Rejection,
     RoundState,
     authenticated,
     check_update,
 )
-from fed_server.weights import SERVER_SENDER, Architecture, ModelWeights, parse_sender
+from fed_server.weights import SERVER_SENDER, Architecture, ModelWeights, _str, parse_sender
+from sim_warehouse import state_file
 
 CHECKPOINT_FORMAT = 1
 
@@ -80,23 +83,60 @@ class FedConfig:
 
     def __post_init__(self):
         check_rule(self.aggregation, self.trim)
-        checks = {"m_bar": self.m_bar >= 1, "local_epochs": self.local_epochs >= 1,
-                  "deadline_s": self.deadline_s > 0, "seed": self.seed >= 0,
+        checks = {"m_bar": 1 <= self.m_bar <= MAX_SELECTED,
+                  "local_epochs": 1 <= self.local_epochs <= MAX_LOCAL_EPOCHS,
+                  "deadline_s": 0 < self.deadline_s <= MAX_DEADLINE_S, "seed": self.seed >= 0,
                   "max_bytes": self.max_bytes >= 0}
         for key, ok in checks.items():
             if not ok:
                 raise ValueError(f"fed.{key}: {getattr(self, key)!r}: out of range")
 
 
+ANNOUNCEMENT_DOMAIN = b"fed_wms.FedRound.v1\n"
+
+
 @dataclass(frozen=True)
 class RoundAnnouncement:
-    """The content of one ``wms_msgs/FedRound`` (deadline on the caller's clock, s)."""
+    """The content of one ``wms_msgs/FedRound`` (deadline on the caller's clock, s).
+
+    Signed by the server's key as a global model is (:mod:`fed_server.signing`): the digest
+    is sha256 hex over ANNOUNCEMENT_DOMAIN, u32(round), u32(len(selected)), u16 per id,
+    i64(deadline in whole milliseconds), u32(local_epochs), str(aggregation), encoded as
+    in :mod:`fed_server.weights`. The domain keeps a global's signature from passing as an
+    announcement's.
+    """
 
     round: int
     selected: tuple[int, ...]
     deadline: float
     local_epochs: int
     aggregation: str
+    digest: str = ""
+    key_id: str = ""
+    signature: bytes = b""
+
+    @property
+    def sender(self) -> str:
+        """Who announces rounds: the server, always (the key must be its)."""
+        return SERVER_SENDER
+
+    def compute_digest(self) -> str:
+        """sha256 hex of the fields (class docstring); the fields must fit their wire types."""
+        h = hashlib.sha256(ANNOUNCEMENT_DOMAIN)
+        h.update(struct.pack(f"<II{len(self.selected)}H", self.round, len(self.selected),
+                             *self.selected))
+        h.update(struct.pack("<qI", round(self.deadline * 1000), self.local_epochs))
+        h.update(_str(self.aggregation))
+        return h.hexdigest()
+
+    def sealed(self) -> RoundAnnouncement:
+        """A copy with ``digest`` computed (unsigned)."""
+        return replace(self, digest=self.compute_digest(), key_id="", signature=b"")
+
+    def signed(self, key: SigningKey) -> RoundAnnouncement:
+        """A copy with the digest computed and signed by ``key``."""
+        digest = self.compute_digest()
+        return replace(self, digest=digest, key_id=key.key_id, signature=key.sign(digest))
 
 
 @dataclass(frozen=True)
@@ -204,8 +244,11 @@ class FedServerCore:
         if self._open is not None:
             raise RuntimeError(f"round {self._round} is still open")
         c = self.config
-        ann = RoundAnnouncement(self._round, self.selection(self._round),
-                                float(now) + c.deadline_s, c.local_epochs, c.aggregation)
+        # whole milliseconds: what the digest covers survives the wire's sec + nanosec
+        deadline = round((float(now) + c.deadline_s) * 1000) / 1000
+        ann = RoundAnnouncement(self._round, self.selection(self._round), deadline,
+                                c.local_epochs, c.aggregation)
+        ann = ann.signed(self.server_key) if self.server_key is not None else ann.sealed()
         for m in ann.selected:
             self._stats[m].selected += 1
         self._open = _Open(ann)
@@ -379,26 +422,19 @@ class FedServerCore:
         self._rounds_kept = int(counters["rounds_kept"])
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write :meth:`state_dict` to ``path`` atomically: an npz of the global tensors
-        plus a JSON entry (no pickle, so loading runs no code)."""
+        """Write :meth:`state_dict` to ``path`` atomically (sim_warehouse.state_file): the
+        global tensors as arrays plus a JSON document; no pickle, so loading runs no code."""
         d = self.state_dict()
         arrays = {f"global/{k}": v for k, v in (d.pop("global") or {}).items()}
-        buf = io.BytesIO()
-        np.savez(buf, __meta__=np.array(json.dumps(d)), **arrays)
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        tmp.write_bytes(buf.getvalue())
-        os.replace(tmp, path)
+        state_file.save(path, d, arrays)
 
     def load(self, path: str | os.PathLike) -> None:
-        """Resume from a :meth:`save` file; ValueError (one line) when it cannot be used."""
+        """Resume from a :meth:`save` file; ValueError (one line) when it cannot be used:
+        missing, empty, truncated, not a checkpoint, or another federation's."""
         try:
-            with np.load(path, allow_pickle=False) as z:
-                d = json.loads(str(z["__meta__"]))
-                arrays = {k[len("global/"):]: z[k] for k in z.files if k.startswith("global/")}
-        except (OSError, ValueError, KeyError) as exc:
-            raise ValueError(f"{path}: not a fed_server checkpoint ({exc})") from None
-        if not isinstance(d, dict):
-            raise ValueError(f"{path}: not a fed_server checkpoint")
+            d, z = state_file.load(path)
+        except state_file.StateFileError as exc:
+            raise ValueError(f"{path}: not a fed_server checkpoint ({exc.reason})") from None
+        arrays = {k[len("global/"):]: a for k, a in z.items() if k.startswith("global/")}
         d["global"] = arrays if d.get("global_version") is not None else None
         self.load_state_dict(d)

@@ -1,4 +1,5 @@
-"""Validation of untrusted weights before they can touch the global model.
+"""Validation of untrusted weights before they can touch the global model, and the codes
+and limits of round announcements.
 
 :func:`check_update` runs on every local update the server receives, :func:`check_global`
 (in :mod:`fed_server.client`) on every global model a WMS receives. A failed check is a
@@ -16,6 +17,13 @@ checks run in this order and the first failure is reported:
     architecture, tensors, sample_count, non_finite
                                     does it fit the model, can it be averaged
 
+(:func:`~fed_server.client.check_global` tests stale_round before the digest: a message
+claiming an old version is refused, whoever sent it, without hashing its data.) A round
+announcement (:func:`fed_server.client.check_announcement`) is refused, with a code of
+:data:`ANNOUNCEMENT_CODES`, for local_epochs, selected, aggregation or deadline out of
+range, then unsigned, unknown_key, digest, bad_signature, and stale_round when it is not
+news to the warehouse (:meth:`fed_server.client_rounds.ClientRounds.stale`).
+
 Everything after ``bad_signature`` is known to come from the key's owner (when keys are
 checked): :func:`authenticated` says so, and the server counts such a message as a sign
 of life of its sender even when it rejects it (a straggler answering late).
@@ -25,11 +33,20 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from fed_server.signing import VerifyKey
 from fed_server.weights import Architecture, ModelWeights, parse_sender
+
+MAX_LOCAL_EPOCHS = 1000
+"""most local epochs a round may ask for (FedConfig refuses more; a WMS refuses an
+announcement of more: it would take the warehouse out of the federation)"""
+MAX_DEADLINE_S = 86400.0
+"""longest round: FedConfig's deadline_s and an announcement's deadline from now"""
+MAX_SELECTED = 1024
+"""most warehouses one round selects (FedConfig's m_bar): the bound of FedRound.selected"""
 
 REJECTION_CODES = {
     "oversized": "the message is larger than the receiver accepts",
@@ -50,7 +67,21 @@ REJECTION_CODES = {
     "sample_count": "sample count 0 where updates are weighted by it",
     "non_finite": "NaN or Inf in the data",
 }
-"""Every rejection code with what it means."""
+"""Every rejection code of a model (update or global) with what it means."""
+
+ANNOUNCEMENT_CODES = {
+    "local_epochs": f"local_epochs outside 1..{MAX_LOCAL_EPOCHS}",
+    "selected": f"no warehouse selected, more than {MAX_SELECTED}, or the ids not sorted "
+                "and unique",
+    "aggregation": "not an aggregation rule",
+    "deadline": f"the deadline has passed or is more than {MAX_DEADLINE_S:.0f} s away",
+    **{code: REJECTION_CODES[code] for code in ("unsigned", "unknown_key", "digest",
+                                                "bad_signature")},
+    "stale_round": "a round before the one after the version held, or no newer than the "
+                   "announcement taken (a replay)",
+}
+"""Every rejection code of a round announcement (fed_server.client.check_announcement,
+fed_server.client_rounds.ClientRounds.stale) with what it means."""
 
 _BEFORE_AUTH = frozenset(("oversized", "sender", "unsigned", "unknown_key", "key_mismatch",
                           "digest", "bad_signature"))
@@ -61,7 +92,8 @@ OVERHEAD_BYTES = 65536
 
 @dataclass(frozen=True)
 class Rejection:
-    """Why a message was refused: ``code`` (a key of REJECTION_CODES) and one line."""
+    """Why a message was refused: ``code`` (a key of REJECTION_CODES, or of
+    ANNOUNCEMENT_CODES for an announcement) and one line."""
 
     code: str
     text: str
@@ -140,7 +172,23 @@ def check_update(msg: ModelWeights, state: RoundState, now: float, *,
     return None
 
 
-def check_authentic(msg: ModelWeights, keys: Mapping[str, VerifyKey] | None,
+class Signed(Protocol):
+    """What check_authentic reads: ModelWeights and RoundAnnouncement."""
+
+    @property
+    def sender(self) -> str: ...
+    @property
+    def round(self) -> int: ...
+    @property
+    def digest(self) -> str: ...
+    @property
+    def key_id(self) -> str: ...
+    @property
+    def signature(self) -> bytes: ...
+    def compute_digest(self) -> str: ...
+
+
+def check_authentic(msg: Signed, keys: Mapping[str, VerifyKey] | None,
                     no: Callable[[str, str], Rejection] | None = None) -> Rejection | None:
     """unsigned, unknown_key, key_mismatch, digest, bad_signature (keys None: digest only).
 
@@ -163,7 +211,7 @@ def check_authentic(msg: ModelWeights, keys: Mapping[str, VerifyKey] | None,
     return None
 
 
-def _rejector(msg: ModelWeights) -> Callable[[str, str], Rejection]:
+def _rejector(msg: Signed) -> Callable[[str, str], Rejection]:
     def no(code: str, text: str) -> Rejection:
         return Rejection(code, text, msg.sender, msg.round)
     return no

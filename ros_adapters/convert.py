@@ -1,6 +1,22 @@
-"""Core types <-> wms_msgs messages, for the nodes. Nothing else happens here."""
+"""Core types <-> wms_msgs messages, for the nodes; what comes in is range-checked here.
+
+Every field of a subscribed message (WarehouseReport for the WMS, AssignmentArray for the
+sim) is checked before it reaches a core, with the ranges the cores define: task kinds from
+sim_warehouse.kinds, blocks from the warehouse's P x Q, robots from its fleet, ids and
+counters within the cores' int64, times finite and >= 0 (speeds > 0), stamps well formed,
+and lists bounded (robots: the fleet; completions and assignments: at most one a robot;
+waiting tasks and arrivals: world.MAX_WAITING; reasons: world.MAX_REASONS). A message that
+fails is refused whole with BadMessage, one line naming the field and its value; the node
+logs it once, counts it, and goes on. What depends on the state of the world (is that robot
+free, that task next, that slot the current one) is the cores' to refuse: SimWorld.check,
+SimWorld.offer, Scheduler.decide. header.frame_id is not read.
+"""
 
 from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -16,9 +32,30 @@ from wms_msgs.msg import (
     WarehouseReport,
 )
 
-from sim_warehouse.kinds import RETRIEVAL, STORAGE
-from sim_warehouse.world import Assignment, Completions, Report, Robots, Tasks
+from sim_warehouse.config import ROBOT_TYPES, Layout, WarehouseConfig
+from sim_warehouse.kinds import KIND_NAMES, RETRIEVAL, STORAGE
+from sim_warehouse.world import (
+    MAX_REASONS,
+    MAX_WAITING,
+    Assignment,
+    Completions,
+    Report,
+    Robots,
+    Tasks,
+)
 from wms_scheduler.scheduler import QueueStats
+
+INT64_MAX = 2**63 - 1   # ids and counters live in the cores' int64 arrays
+_KIND_TEXT = "a task kind is " + " or ".join(f"{k} ({n})" for k, n in KIND_NAMES.items())
+
+
+class BadMessage(ValueError):
+    """A message refused at conversion: str() is one line naming the field and its value;
+    `code` is the field without indices, so a log says each kind of problem once."""
+
+    def __init__(self, field: str, value, why: str):
+        super().__init__(f"{field}: {value!r}: {why}")
+        self.code = re.sub(r"\[\d+\]", "", field)
 
 
 def to_time(seconds: float) -> Time:
@@ -30,18 +67,96 @@ def from_time(t: Time) -> float:
     return t.sec + t.nanosec * 1e-9
 
 
+# Checks ----------------------------------------------------------------------------
+def _require(field: str, ok: bool, value, why: str) -> None:
+    if not ok:
+        raise BadMessage(field, value, why)
+
+
+def _values(field: str, items: Sequence, attr: str, ok, why: str) -> list:
+    """Field `attr` of every item, each passing ok(value), or BadMessage naming the first
+    one that does not (lists are short: plain Python beats numpy here)."""
+    values = [getattr(x, attr) for x in items]
+    if not all(map(ok, values)):
+        i = next(i for i, v in enumerate(values) if not ok(v))
+        raise BadMessage(f"{field}[{i}].{attr}", values[i], why)
+    return values
+
+
+def _ints(field: str, items: Sequence, attr: str, lo: int, hi: int) -> np.ndarray:
+    """An integer field of every item as int64, each in lo..hi."""
+    return np.array(_values(field, items, attr, lambda v: lo <= v <= hi, f"outside {lo}..{hi}"),
+                    np.int64)
+
+
+def _kinds(field: str, items: Sequence) -> np.ndarray:
+    return np.array(_values(field, items, "kind", KIND_NAMES.__contains__, _KIND_TEXT), np.int64)
+
+
+def _seconds(field: str, items: Sequence, attr: str, positive: bool = False) -> np.ndarray:
+    """A float field (a duration or a speed) of every item: finite and >= 0, or > 0."""
+    if positive:
+        values = _values(field, items, attr, lambda v: 0 < v < math.inf, "must be finite and > 0")
+    else:
+        values = _values(field, items, attr, lambda v: 0 <= v < math.inf,
+                         "must be finite and >= 0")   # NaN fails every comparison
+    return np.array(values, np.float64)
+
+
+def _stamp(field: str, t: Time) -> float:
+    _require(f"{field}.sec", t.sec >= 0, t.sec, "simulated time starts at 0")
+    _require(f"{field}.nanosec", t.nanosec < 1_000_000_000, t.nanosec, "must be < 10**9")
+    return from_time(t)
+
+
+def _length(field: str, items: Sequence, most: int) -> None:
+    _require(field, len(items) <= most, len(items), f"too many entries (at most {most})")
+
+
+def _count(field: str, value: int) -> int:
+    _require(field, value <= INT64_MAX, value, f"outside 0..{INT64_MAX}")
+    return value
+
+
+# WarehouseReport (sim -> WMS) -----------------------------------------------------
 def _tasks_to_msgs(t: Tasks) -> list[TaskArrival]:
     return [TaskArrival(task_id=int(i), kind=int(k), block_row=int(r), block_col=int(c),
                         arrival_stamp=to_time(float(s)))
             for i, k, r, c, s in zip(*t)]
 
 
-def _msgs_to_tasks(msgs) -> Tasks:
-    return Tasks(np.array([m.task_id for m in msgs], np.int64),
-                 np.array([m.kind for m in msgs], np.int64),
-                 np.array([m.block_row for m in msgs], np.int16),
-                 np.array([m.block_col for m in msgs], np.int16),
-                 np.array([from_time(m.arrival_stamp) for m in msgs], np.float64))
+def _msgs_to_tasks(field: str, msgs: Sequence, layout: Layout, most: int) -> Tasks:
+    _length(field, msgs, most)
+    stamps = [_stamp(f"{field}[{i}].arrival_stamp", m.arrival_stamp) for i, m in enumerate(msgs)]
+    return Tasks(_ints(field, msgs, "task_id", 1, INT64_MAX), _kinds(field, msgs),
+                 _ints(field, msgs, "block_row", 1, layout.P).astype(np.int16),
+                 _ints(field, msgs, "block_col", 1, layout.Q).astype(np.int16),
+                 np.array(stamps, np.float64))
+
+
+def _msgs_to_robots(rs: Sequence, cfg: WarehouseConfig) -> Robots:
+    k, lay = cfg.n_robots, cfg.layout
+    _require("robots", len(rs) == k, len(rs),
+             f"entries, one per robot of {cfg.name}'s fleet of {k}")
+    for i, r in enumerate(rs):
+        _require(f"robots[{i}].robot_id", r.robot_id == i, r.robot_id, "not in fleet order")
+        # a place is a block (i >= 1, j >= 1) or the stations' corner (0, 0): see layout.py
+        at_block = r.position_kind == RobotStatus.POSITION_BLOCK
+        _require(f"robots[{i}].block_row", (at_block and 1 <= r.block_row <= lay.P
+                                            and 1 <= r.block_col <= lay.Q)
+                 or (r.position_kind == RobotStatus.POSITION_STATION
+                     and r.block_row == r.block_col == 0),
+                 (r.position_kind, r.block_row, r.block_col),
+                 f"(position_kind, row, col) must be a block in 1..{lay.P} x 1..{lay.Q} or "
+                 "the stations (0, 0, 0)")
+    types = _ints("robots", rs, "robot_type", 0, len(ROBOT_TYPES) - 1)
+    state = _ints("robots", rs, "state", RobotStatus.STATE_FREE, RobotStatus.STATE_BUSY)
+    row, col = (np.array([getattr(r, a) for r in rs], np.int16) for a in ("block_row", "block_col"))
+    return Robots(types.astype(np.uint8), state == RobotStatus.STATE_BUSY,
+                  _seconds("robots", rs, "speed_mps", positive=True),
+                  _seconds("robots", rs, "pick_place_s"),
+                  _seconds("robots", rs, "remaining_s"),
+                  _ints("robots", rs, "task_id", 0, INT64_MAX), row, col)
 
 
 def report_to_msg(r: Report, frame_id: str) -> WarehouseReport:
@@ -49,7 +164,9 @@ def report_to_msg(r: Report, frame_id: str) -> WarehouseReport:
                           queue_storage=int((r.waiting.kind == STORAGE).sum()),
                           queue_retrieval=int((r.waiting.kind == RETRIEVAL).sum()),
                           rejected_assignments=r.rejected_total, missed_slots=r.missed_total,
-                          rejection_reasons=r.rejection_reasons)
+                          rejection_reasons=r.rejection_reasons,
+                          refused_decisions=r.refused_decisions,
+                          extra_publisher_slots=r.extra_publisher_slots)
     msg.header.stamp = to_time(r.now_s)
     msg.header.frame_id = frame_id
     msg.arrivals = _tasks_to_msgs(r.arrivals)
@@ -71,29 +188,38 @@ def report_to_msg(r: Report, frame_id: str) -> WarehouseReport:
     return msg
 
 
-def msg_to_report(m: WarehouseReport) -> Report:
-    rs = m.robots
-    robots = Robots(
-        np.array([x.robot_type for x in rs], np.uint8),
-        np.array([x.state == RobotStatus.STATE_BUSY for x in rs], bool),
-        np.array([x.speed_mps for x in rs], np.float64),
-        np.array([x.pick_place_s for x in rs], np.float64),
-        np.array([x.remaining_s for x in rs], np.float64),
-        np.array([x.task_id for x in rs], np.int64),
-        np.array([x.block_row for x in rs], np.int16),
-        np.array([x.block_col for x in rs], np.int16),
-    )
-    cs = m.completions
-    completions = Completions(np.array([x.task_id for x in cs], np.int64),
-                              np.array([x.kind for x in cs], np.int64),
-                              np.array([x.robot_id for x in cs], np.int64),
-                              np.array([x.service_s for x in cs]),
-                              np.array([x.wait_s for x in cs]))
-    return Report(m.slot, from_time(m.header.stamp), m.warehouse_id, m.slot_s,
-                  _msgs_to_tasks(m.arrivals), _msgs_to_tasks(m.waiting), completions, robots,
-                  m.rejected_assignments, m.missed_slots, list(m.rejection_reasons))
+def msg_to_report(m: WarehouseReport, cfg: WarehouseConfig,
+                  max_waiting: int = MAX_WAITING) -> Report:
+    """The report of warehouse `cfg`, every field checked; BadMessage if one is out of range."""
+    _require("warehouse_id", m.warehouse_id == cfg.warehouse_id, m.warehouse_id,
+             f"not this warehouse ({cfg.name})")
+    slot = _count("slot", m.slot)
+    now_s = _stamp("header.stamp", m.header.stamp)
+    _require("slot_s", np.isfinite(m.slot_s) and m.slot_s > 0, m.slot_s,
+             "must be finite and > 0")
+    waiting = _msgs_to_tasks("waiting", m.waiting, cfg.layout, max_waiting)
+    arrivals = _msgs_to_tasks("arrivals", m.arrivals, cfg.layout, max_waiting)
+    for field, kind in (("queue_storage", STORAGE), ("queue_retrieval", RETRIEVAL)):
+        n = int((waiting.kind == kind).sum())
+        _require(field, getattr(m, field) == n, getattr(m, field),
+                 f"the waiting list holds {n} {KIND_NAMES[kind]} tasks")
+    robots = _msgs_to_robots(m.robots, cfg)
+    cs, k = m.completions, cfg.n_robots
+    _length("completions", cs, k)   # a robot finishes at most one task a slot
+    completions = Completions(_ints("completions", cs, "task_id", 1, INT64_MAX),
+                              _kinds("completions", cs),
+                              _ints("completions", cs, "robot_id", 0, k - 1),
+                              _seconds("completions", cs, "service_s"),
+                              _seconds("completions", cs, "wait_s"))
+    _length("rejection_reasons", m.rejection_reasons, MAX_REASONS)
+    return Report(slot, now_s, m.warehouse_id, float(m.slot_s), arrivals, waiting, completions,
+                  robots, _count("rejected_assignments", m.rejected_assignments),
+                  _count("missed_slots", m.missed_slots), list(m.rejection_reasons),
+                  _count("refused_decisions", m.refused_decisions),
+                  _count("extra_publisher_slots", m.extra_publisher_slots))
 
 
+# AssignmentArray (WMS -> sim) -----------------------------------------------------
 def assignments_to_msg(slot: int, warehouse_id: int, stamp_s: float,
                        assignments: list[Assignment]) -> AssignmentArray:
     msg = AssignmentArray(slot=slot, warehouse_id=warehouse_id)
@@ -103,8 +229,17 @@ def assignments_to_msg(slot: int, warehouse_id: int, stamp_s: float,
     return msg
 
 
-def msg_to_assignments(m: AssignmentArray) -> list[Assignment]:
-    return [Assignment(a.robot_id, a.task_id, a.kind) for a in m.assignments]
+def msg_to_assignments(m: AssignmentArray, cfg: WarehouseConfig) -> list[Assignment]:
+    """The decision for warehouse `cfg`, or BadMessage. Which robots and kinds exist and
+    which tasks wait is the world's to judge, one assignment at a time (SimWorld.check)."""
+    _require("warehouse_id", m.warehouse_id == cfg.warehouse_id, m.warehouse_id,
+             f"not this warehouse ({cfg.name})")
+    _count("slot", m.slot)
+    _stamp("header.stamp", m.header.stamp)
+    a = m.assignments
+    _length("assignments", a, cfg.n_robots)   # one task a robot at most
+    task_ids = _ints("assignments", a, "task_id", 0, INT64_MAX)
+    return [Assignment(x.robot_id, int(t), x.kind) for x, t in zip(a, task_ids)]
 
 
 def queue_stats_to_msg(s: QueueStats, warehouse_id: int, stamp_s: float) -> QueueState:

@@ -8,6 +8,12 @@ seconds, with whatever assignments arrived in time. Header stamps carry simulate
 
 Before slot 0 it waits until the WMS (and, with `wait_for_recorder`, the recorder) is
 subscribed, so no slot is lost at start-up. With `max_slots` > 0 it exits after that many.
+
+Every AssignmentArray is checked: a malformed one (ros_adapters.convert), one for another
+slot and a second one for a slot are refused whole, logged once per kind and counted in
+the report (refused_decisions); the first one of the current slot is the decision. A slot
+during which `report` or `assignments` has more than one publisher (only this node and its
+WMS should publish them) is counted too (extra_publisher_slots) and logged once.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from ros_adapters.node_main import run_node
 from ros_adapters.once_logger import OnceLogger
 from ros_adapters.params import declare, validate_on_set, warehouse_config
 from sim_warehouse.theory import warehouse_analysis
-from sim_warehouse.world import SimWorld
+from sim_warehouse.world import MAX_WAITING, Refusal, SimWorld
 
 NODE_DEFAULTS = {"lockstep": True, "lockstep_timeout_s": 2.0, "realtime_speedup": 1.0,
                  "max_slots": 0, "wait_for_recorder": False, "startup_timeout_s": 60.0}
@@ -42,28 +48,43 @@ class SimWarehouse(Node):
         for warning in warehouse_analysis(self.cfg)["warnings"]:
             self.get_logger().warning(warning)
         self.pub = self.create_publisher(WarehouseReport, "report", qos.SLOT_TOPICS)
-        self.create_subscription(AssignmentArray, "assignments", self.on_assignments,
-                                 qos.SLOT_TOPICS)
-        self.pending: dict[int, AssignmentArray] = {}
+        self.sub = self.create_subscription(AssignmentArray, "assignments",
+                                            self.on_assignments, qos.SLOT_TOPICS)
 
     def on_assignments(self, msg: AssignmentArray) -> None:
-        self.pending[msg.slot] = msg
+        try:
+            assignments = convert.msg_to_assignments(msg, self.cfg)
+        except convert.BadMessage as e:
+            refusal = Refusal("malformed", f"malformed AssignmentArray refused: {e}")
+            self.world.refuse(refusal, len(msg.assignments))
+            self.log.warning(f"malformed.{e.code}", refusal.text)
+            return
+        self.refused(self.world.offer(msg.slot, assignments))
 
     def publish_report(self) -> None:
-        self.pub.publish(convert.report_to_msg(self.world.report(), self.cfg.name))
+        report = self.world.report()
+        if len(report.waiting.task_id) > MAX_WAITING:
+            self.log.warning("overloaded", f"{len(report.waiting.task_id)} tasks waiting, over "
+                             f"the {MAX_WAITING} a report may list: the WMS refuses them")
+        self.pub.publish(convert.report_to_msg(report, self.cfg.name))
 
     def finish_slot(self) -> None:
-        """Apply the current slot's assignments (or run it idle) and drop stale ones."""
+        """Run the slot with its decision (or idle), counting a crowded lockstep topic."""
+        publishers = {self.sub.topic_name: self.sub.get_publisher_count(),
+                      self.pub.topic_name: self.count_publishers(self.pub.topic_name)}
+        crowded = {topic: n for topic, n in publishers.items() if n > 1}
+        if crowded:
+            self.world.extra_publisher_slots += 1
+        for topic, n in crowded.items():
+            self.log.warning(f"publishers.{topic}",
+                             f"{n} publishers on {topic}, where only this sim and its WMS "
+                             "should publish: a peer may be injecting messages")
         slot = self.world.slot
-        for other in [s for s in self.pending if s != slot]:
-            msg = self.pending.pop(other)
-            self.refused(self.world.apply(msg.slot, convert.msg_to_assignments(msg)))
-        msg = self.pending.pop(slot, None)
-        if msg is None:
-            self.world.skip()
+        refusals = self.world.finish()
+        if refusals is None:
             self.log.warning("missed", f"no assignments for slot {slot}: ran it idle")
         else:
-            self.refused(self.world.apply(slot, convert.msg_to_assignments(msg)))
+            self.refused(refusals)
 
     def refused(self, refusals) -> None:
         for r in refusals:
@@ -88,10 +109,9 @@ def run(node: SimWarehouse) -> None:
     max_slots, lockstep = node.opts["max_slots"], node.opts["lockstep"]
     period = node.cfg.slot_s / node.opts["realtime_speedup"]
     while rclpy.ok() and (max_slots <= 0 or node.world.slot < max_slots):
-        slot = node.world.slot
         node.publish_report()
         deadline = time.monotonic() + (node.opts["lockstep_timeout_s"] if lockstep else period)
-        while time.monotonic() < deadline and not (lockstep and slot in node.pending):
+        while time.monotonic() < deadline and not (lockstep and node.world.decided):
             rclpy.spin_once(node, timeout_sec=max(0.0, deadline - time.monotonic()))
         node.finish_slot()
     # a reliable writer's unacknowledged samples die with its process: let the readers (the
@@ -100,7 +120,9 @@ def run(node: SimWarehouse) -> None:
         node.get_logger().warning("readers of report had not acknowledged the last reports")
     w = node.world
     node.get_logger().info(f"{node.cfg.name}: done after {w.slot} slots; "
-                           f"{w.rejected_total} assignments refused, {w.missed_total} slots missed")
+                           f"{w.rejected_total} assignments refused, {w.missed_total} slots "
+                           f"missed, {w.refused_decisions} decisions refused whole, "
+                           f"{w.extra_publisher_slots} slots with extra publishers")
 
 
 def main(args=None) -> int:

@@ -7,6 +7,11 @@ An assignment is refused, with its reason, when its slot is not the current one,
 robot is unknown, busy or already assigned this slot, its kind is unknown, or its task
 is not waiting or not next in its FCFS queue. Refused assignments leave the robot idle
 and lose nothing: the task stays waiting.
+
+A slot has one decision. Over ROS every AssignmentArray is offered (:meth:`SimWorld.offer`):
+the first one for the current slot is kept and applied when the slot ends; any other, for
+another slot or a second one for this slot (two deciders: one of them is an impostor), is
+refused whole and counted, never silently replacing the first.
 """
 
 from __future__ import annotations
@@ -18,6 +23,14 @@ import numpy as np
 from .config import WarehouseConfig
 from .engine import BatchEngine
 from .kinds import IDLE, KIND_NAMES, RETRIEVAL, STORAGE
+
+#: The most waiting tasks a report lists (and so arrivals, which are among them). Every
+#: waiting task travels in every report, so this bounds a report (24 bytes a task): 10,000
+#: is far beyond the queues of the presets (an overloaded paper warehouse gains about half
+#: a task a slot), and the WMS refuses a longer list as malformed (the sim warns once).
+MAX_WAITING = 10_000
+#: The most rejection reasons a report carries; later refusals of the slot are counted only.
+MAX_REASONS = 100
 
 
 class Tasks(NamedTuple):
@@ -65,13 +78,15 @@ class Report(NamedTuple):
     rejected_total: int
     missed_total: int
     rejection_reasons: list[str]
+    refused_decisions: int       # AssignmentArrays refused whole
+    extra_publisher_slots: int   # slots with more than one publisher on a lockstep topic
 
 
 class Refusal(NamedTuple):
     """Why an assignment was refused: a code to count and log by, and a sentence."""
 
-    code: str   # wrong_slot, unknown_robot, assigned_twice, busy_robot, unknown_kind,
-                # not_waiting, not_next
+    code: str   # wrong_slot, second_decision, malformed (a whole decision); unknown_robot,
+                # assigned_twice, busy_robot, unknown_kind, not_waiting, not_next (one)
     text: str
 
 
@@ -96,6 +111,9 @@ class SimWorld:
         self.engine = BatchEngine([cfg], seed=cfg.seed)
         self.rejected_total = 0
         self.missed_total = 0
+        self.refused_decisions = 0
+        self.extra_publisher_slots = 0      # counted by the node, which sees the graph
+        self._decision: list[Assignment] | None = None  # the current slot's, once offered
         self._reasons: list[str] = []   # refusals while deciding the current slot
         self._reported: list[str] = []  # refusals of the slot before, in the next report
 
@@ -115,7 +133,7 @@ class SimWorld:
                         e.col[0].copy())
         return Report(e.slot, e.now_s, self.cfg.warehouse_id, e.slot_s, arrivals,
                       waiting_tasks(e), done, robots, self.rejected_total, self.missed_total,
-                      list(self._reported))
+                      list(self._reported), self.refused_decisions, self.extra_publisher_slots)
 
     def check(self, slot: int,
               assignments: list[Assignment]) -> tuple[np.ndarray, list[Refusal]]:
@@ -154,22 +172,65 @@ class SimWorld:
                     taken[a.kind] += 1
         return actions, reasons
 
-    def apply(self, slot: int, assignments: list[Assignment]) -> list[Refusal]:
-        """Check a decision; step the slot unless it was for another slot. Returns the refusals."""
-        actions, refusals = self.check(slot, assignments)
-        current = slot == self.slot
-        self.rejected_total += len(refusals) if current else len(assignments)
-        self._reasons += [r.text for r in refusals]
-        if current:
-            self._step(actions)
+    @property
+    def decided(self) -> bool:
+        """A decision for the current slot has been offered."""
+        return self._decision is not None
+
+    def offer(self, slot: int, assignments: list[Assignment]) -> list[Refusal]:
+        """An AssignmentArray arrived. The first one for the current slot is kept for
+        :meth:`finish`; any other is refused whole and counted (the refusals returned)."""
+        if slot == self.slot and self._decision is None:
+            self._decision = assignments
+            return []
+        if slot == self.slot:
+            refusal = Refusal("second_decision", f"a second decision for slot {slot} "
+                                                 f"({len(assignments)} assignments): refused, "
+                                                 "the first one stands")
+        else:
+            refusal = Refusal("wrong_slot", f"{len(assignments)} assignments for slot {slot}, "
+                                            f"but the current slot is {self.slot}")
+        self.refuse(refusal, len(assignments))
+        return [refusal]
+
+    def refuse(self, refusal: Refusal, n_assignments: int) -> None:
+        """Count a decision refused whole (the node's converter refuses malformed ones)."""
+        self.refused_decisions += 1
+        self.rejected_total += n_assignments
+        self._note(refusal.text)
+
+    def finish(self) -> list[Refusal] | None:
+        """Run the current slot with the decision offered for it, and return the refusals
+        of its assignments; None when none was offered: the slot ran idle (missed)."""
+        if self._decision is None:
+            self.skip()
+            return None
+        actions, refusals = self.check(self.slot, self._decision)
+        self.rejected_total += len(refusals)
+        for r in refusals:
+            self._note(r.text)
+        self._step(actions)
         return refusals
+
+    def apply(self, slot: int, assignments: list[Assignment]) -> list[Refusal]:
+        """Check a decision and run the slot with it (in-process: one decision a slot); a
+        decision for another slot is refused and the slot does not run. The refusals."""
+        refusals = self.offer(slot, assignments)
+        if refusals:
+            return refusals
+        return self.finish() or []
 
     def skip(self) -> None:
         """No decision came in time (lockstep timeout): the slot runs with every robot idle."""
         self.missed_total += 1
         self._step(np.zeros((1, self.engine.k), np.int8))
 
+    def _note(self, reason: str) -> None:
+        if len(self._reasons) < MAX_REASONS:
+            self._reasons.append(reason)
+
     def _step(self, actions: np.ndarray) -> None:
         # the next report carries the refusals gathered while this slot was decided
         self._reported, self._reasons = self._reasons, []
+        self._decision = None
         self.engine.step(actions)

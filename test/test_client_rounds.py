@@ -18,8 +18,9 @@ ARRAYS = {"policy.0.weight": np.arange(6, dtype=np.float32).reshape(2, 3),
 ARCH = Architecture.of(ARRAYS, "test-mlp")
 
 
-def ann(round_: int, selected=(1, 2), local_epochs: int = 1) -> RoundAnnouncement:
-    return RoundAnnouncement(round_, tuple(selected), 100.0, local_epochs, "mean")
+def ann(round_: int, selected=(1, 2), local_epochs: int = 1,
+        deadline: float = 100.0) -> RoundAnnouncement:
+    return RoundAnnouncement(round_, tuple(selected), deadline, local_epochs, "mean")
 
 
 def update(m: int, round_: int):
@@ -104,6 +105,23 @@ def test_a_reannounced_round_resends_the_same_update_once_per_announcement():
     assert rounds.epochs == 0, "a re-announcement starts no new epochs"
     assert rounds.announce(ann(1)) is None  # the next round: nothing to resend
     assert rounds.announce(ann(0, selected=(2,))) is None  # not selected: not asked for it
+
+
+def test_an_announcement_is_taken_only_when_it_is_news():
+    rounds = ClientRounds(1)
+    assert rounds.stale(ann(0), None) is None   # nothing held yet: any round
+    assert rounds.stale(ann(2), 3).code == "stale_round", "version 3 came of round 2: over"
+    assert rounds.stale(ann(3), 3) is None
+    assert rounds.stale(ann(9), 3) is None, "rounds without updates keep the version"
+    rounds.announce(ann(3))
+    synced(rounds)
+    sent = rounds.send(update(1, 3))
+    replay = ann(3)   # the same announcement again
+    assert rounds.stale(replay, 3).code == "stale_round", "a replay: no resend"
+    assert rounds.stale(ann(2, deadline=500.0), 3).code == "stale_round"
+    restarted = ann(3, deadline=160.0)   # the server restarted inside round 3
+    assert rounds.stale(restarted, 3) is None and rounds.announce(restarted) is sent
+    assert rounds.stale(ann(4, deadline=50.0), 4) is None, "a later round, any deadline"
 
 
 def test_the_round_is_over_when_the_next_is_announced():

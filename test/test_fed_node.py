@@ -22,12 +22,19 @@ from graph_util import (
 )
 
 from fed_server.aggregation import aggregate
-from fed_server.client import check_global
+from fed_server.client import check_announcement, check_global
 from fed_server.rounds import FedConfig, FedServerCore, RoundAnnouncement
 from fed_server.signing import load_key, load_public_key
+from fed_server.validation import MAX_SELECTED
 from fed_server.weights import ModelWeights
 from ros_adapters import qos
-from ros_adapters.convert_fed import msg_to_round, msg_to_weights, round_to_msg, weights_to_msg
+from ros_adapters.convert_fed import (
+    ROUND_BOUNDS,
+    msg_to_round,
+    msg_to_weights,
+    round_to_msg,
+    weights_to_msg,
+)
 from sim_warehouse.kinds import N_ACTIONS
 from wms_scheduler.agent_weights import agent_architecture, agent_update, agent_weights
 from wms_scheduler.observation import observation_size
@@ -141,10 +148,26 @@ def test_conversion_round_trips_keep_every_field_and_the_digest(tmp_path):
     a = RoundAnnouncement(round=4, selected=(1, 3, 65535), deadline=1797265472.656497,
                           local_epochs=2, aggregation="trimmed_mean")
     msg = round_to_msg(a, 1.0)
-    assert msg.deadline.sec == 1797265472 and msg.header.stamp.sec == 1
+    assert msg.deadline.sec == 1797265472 and msg.stamp.sec == 1
     b = msg_to_round(msg)
     assert dataclasses.replace(b, deadline=a.deadline) == a
     assert abs(b.deadline - a.deadline) < 1e-6
+
+
+def test_a_signed_announcement_still_verifies_after_the_wire(tmp_path):
+    create_keys(tmp_path, ["fed_server"], force=False)
+    key = load_key(tmp_path / "fed_server.key")
+    arch = agent_architecture(agent(0))
+    core = FedServerCore(range(1, 40), arch, FedConfig(m_bar=7, deadline_s=3.3),
+                         server_key=key)
+    rng = np.random.default_rng(0)
+    for now in [1797265472.656497, 1.7e9 + 0.9995, *(1.7e9 + rng.uniform(0, 1e8, 30))]:
+        a = core.start_round(float(now))
+        core.finish_round(a.deadline)
+        b = msg_to_round(round_to_msg(a, now))   # deadline through sec + nanosec
+        assert (b.digest, b.key_id, b.signature) == (a.digest, a.key_id, a.signature)
+        assert check_announcement(b, key.public, now) is None, (now, a.deadline, b.deadline)
+    assert ROUND_BOUNDS["selected"] == MAX_SELECTED   # every M-bar FedConfig allows fits
 
 
 # (2) FedAvg over ROS -----------------------------------------------------------------
@@ -363,10 +386,18 @@ def test_a_parameter_change_at_run_time_is_refused_with_a_reason(tmp_path):
     assert result.reason.startswith("fed.deadline_s: read at start-up only")
 
 
+@pytest.mark.parametrize("kind, why", [("junk", "unreadable"), ("empty", "empty file"),
+                                       ("truncated", "unreadable")])
 @pytest.mark.ros
-def test_bad_checkpoint_exits_2(tmp_path):
+def test_bad_checkpoint_exits_2(tmp_path, kind, why):
     bad = tmp_path / "fed.npz"
-    bad.write_bytes(b"not a checkpoint")
+    if kind == "truncated":   # the first half of an archive: a zip without its directory
+        np.savez(bad, w=np.zeros(1000))
+        bad.write_bytes(bad.read_bytes()[:4000])
+    else:   # empty: what a crash between creating the file and writing it leaves
+        bad.write_bytes(b"not a checkpoint" if kind == "junk" else b"")
     p = subprocess.run(server(checkpoint=bad), env=graph_env(), capture_output=True, text=True,
                        timeout=60)
-    assert p.returncode == 2 and "checkpoint: " in p.stderr and str(bad) in p.stderr, p.stderr
+    lines = [line for line in p.stderr.splitlines() if line.strip()]
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    assert "checkpoint: " in lines[0] and str(bad) in lines[0] and why in lines[0], p.stderr

@@ -10,7 +10,8 @@ import stat
 import numpy as np
 import pytest
 
-from fed_server.client import FedClient, check_global, make_update
+from fed_server.client import FedClient, check_announcement, check_global, make_update
+from fed_server.client_rounds import ClientRounds
 from fed_server.rounds import FedConfig, FedServerCore
 from fed_server.signing import (
     AllowList,
@@ -162,6 +163,56 @@ def test_fed_client_keeps_the_newest_version():
     assert client.accept_global(v2) is None and client.version == 2
     assert code(client.accept_global(v1)) == "stale_round" and client.version == 2
     assert client.rejected["stale_round"] == 2
+
+
+# The client: the round announcement -----------------------------------------------------
+def test_check_announcement_cases():
+    core = FedServerCore([1, 2, 3], ARCH, FedConfig(m_bar=2), server_key=SERVER)
+    good, now = core.start_round(1000.0), 1000.5   # signed with the server's key
+    impostor = SigningKey.generate("fed_server")
+    assert check_announcement(good, SERVER.public, now) is None
+    assert code(check_announcement(good.sealed(), SERVER.public, now)) == "unsigned"
+    far = dataclasses.replace(good, round=10**6)
+    assert code(check_announcement(far.signed(impostor), SERVER.public, now)) == "unknown_key"
+    assert code(check_announcement(far, SERVER.public, now)) == "digest"   # altered in transit
+    forged = dataclasses.replace(good, signature=impostor.sign(good.digest))
+    assert code(check_announcement(forged, SERVER.public, now)) == "bad_signature"
+    # a global model's signature does not sign an announcement (another digest domain)
+    g = weights().signed(SERVER)
+    lifted = dataclasses.replace(good, digest=g.digest, signature=g.signature)
+    assert code(check_announcement(lifted, SERVER.public, now)) == "digest"
+    # out of range: refused even when the server's key signed it
+    for change, want in [({"selected": ()}, "selected"), ({"selected": (2, 1)}, "selected"),
+                         ({"selected": (1, 1)}, "selected"), ({"local_epochs": 0}, "local_epochs"),
+                         ({"local_epochs": 10**9}, "local_epochs"),
+                         ({"aggregation": "max"}, "aggregation"),
+                         ({"deadline": now - 0.001}, "deadline"),
+                         ({"deadline": now + 86400.5}, "deadline")]:
+        bad = dataclasses.replace(good, **change).signed(SERVER)
+        assert code(check_announcement(bad, SERVER.public, now)) == want, change
+    # unsigned mode: the digest is still checked
+    unsigned = good.sealed()
+    assert check_announcement(unsigned, None, now) is None
+    assert code(check_announcement(dataclasses.replace(unsigned, round=5), None, now)) == "digest"
+
+
+def test_fed_client_takes_signed_announcements_that_are_news_and_counts_the_rest():
+    core = FedServerCore([1, 2], ARCH, FedConfig(m_bar=2), server_key=SERVER,
+                         initial_weights={"w": np.zeros((2, 2)), "b": np.zeros(2)})
+    client, rounds = FedClient(1, ARCH, server_key=SERVER.public), ClientRounds(1)
+    assert client.accept_global(core.global_weights) is None and client.version == 0
+    round0 = core.start_round(10.0)
+    assert client.check_round(round0, rounds, 11.0) is None
+    rounds.announce(round0)
+    assert code(client.check_round(round0, rounds, 12.0)) == "stale_round"   # a replay
+    forged = dataclasses.replace(round0, round=10**6)
+    assert code(client.check_round(forged, rounds, 12.0)) == "digest"
+    core.finish_round(100.0)   # no update came: the version stays 0, round 1 comes
+    round1 = core.start_round(100.0)
+    assert client.check_round(round1, rounds, 101.0) is None
+    rounds.announce(round1)
+    assert {k: n for k, n in client.rejected_rounds.items() if n} == {"stale_round": 1,
+                                                                       "digest": 1}
 
 
 def test_make_update_refuses_another_warehouses_key():

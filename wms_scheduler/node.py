@@ -51,11 +51,7 @@ class WmsScheduler(Node):
         self.cfg = warehouse_config(self)
         p = declare(self, NODE_DEFAULTS)
         self.opts = p
-        try:
-            reward_cfg = RewardConfig(p["reward.kind"], float(p["reward.k1"]),
-                                      float(p["reward.k2"]))
-        except (ValueError, TypeError) as e:
-            raise ConfigError(str(e)) from None
+        reward_cfg = RewardConfig.from_params(p)
         self.log = OnceLogger(self.get_logger())
         wms = make_wms_policy(p, self.cfg, federated=p["fed.enabled"],
                               on_update=self.on_update)
@@ -72,7 +68,8 @@ class WmsScheduler(Node):
         validate_on_set(self, self.swap_policy, RUNTIME_PARAMS)
         self.assign_pub = self.create_publisher(AssignmentArray, "assignments", qos.SLOT_TOPICS)
         self.queue_pub = self.create_publisher(QueueState, "queue", qos.SLOT_TOPICS)
-        self.create_subscription(WarehouseReport, "report", self.on_report, qos.SLOT_TOPICS)
+        self.report_sub = self.create_subscription(WarehouseReport, "report", self.on_report,
+                                                   qos.SLOT_TOPICS)
         mode = f" ({p['mode']}, checkpoint {p['checkpoint']!r})" if p["policy"] == "ppo" else ""
         self.get_logger().info(f"{self.cfg.name}: policy {p['policy']}{mode}")
 
@@ -89,20 +86,29 @@ class WmsScheduler(Node):
         return None
 
     def on_report(self, msg: WarehouseReport) -> None:
-        if msg.warehouse_id != self.cfg.warehouse_id or len(msg.robots) != self.cfg.n_robots:
-            self.log.warning("foreign_report",
-                             f"ignored a report of warehouse {msg.warehouse_id} with "
-                             f"{len(msg.robots)} robots (this WMS: {self.cfg.name}, "
-                             f"{self.cfg.n_robots} robots)")
+        """Convert (a malformed report is refused), decide (the scheduler may refuse one
+        out of sequence or contradicting the last decision), answer. A refused report is
+        logged once per kind, counted and costs nothing else: no answer, no reward."""
+        publishers = self.report_sub.get_publisher_count()
+        if publishers > 1:
+            self.log.warning("report_publishers",
+                             f"{publishers} publishers on {self.report_sub.topic_name}, where "
+                             "only the sim should publish: a peer may be spoofing reports")
+        try:
+            report = convert.msg_to_report(msg, self.cfg)
+        except convert.BadMessage as e:
+            self.log.warning(f"malformed.{e.code}", f"malformed report refused: {e}")
             return
         if not self.matched:
             self.wait_for_readers()
             if self.fed is not None:
                 self.fed.start()
-        decision, notes = self.scheduler.decide(convert.msg_to_report(msg))
+        decision, notes = self.scheduler.decide(report)
         for code, text in notes:
             self.log.warning(code, text)
-        stamp = convert.from_time(msg.header.stamp)
+        if decision is None:
+            return
+        stamp = report.now_s
         self.assign_pub.publish(convert.assignments_to_msg(
             decision.slot, self.cfg.warehouse_id, stamp, decision.assignments))
         self.queue_pub.publish(convert.queue_stats_to_msg(

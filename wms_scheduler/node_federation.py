@@ -11,15 +11,25 @@ multi-threaded executor, so they arrive while the report callback waits. Before 
 decision the WMS loads the latest global model (version 0 is the server's common
 initialisation; a WMS that restarts or joins late gets the newest one from the
 transient-local topic).
+
+Untrusted input costs nothing: an announcement is taken only when signed by the server
+and news to this warehouse (FedClient.check_round), a global only when it is
+(FedClient.accept_global); the readers are deep enough that refused samples cannot push
+a genuine one out (ros_adapters.qos.LATCHED_READER). Every refusal is logged once per
+code and counted in `fed_status` (std_msgs/String, latched, JSON: the version held, the
+round taken, refusals by code), published after every message of /fed/round or
+/fed/global_weights.
 """
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from pathlib import Path
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from std_msgs.msg import String
 from wms_msgs.msg import FedRound
 from wms_msgs.msg import ModelWeights as ModelWeightsMsg
 
@@ -40,6 +50,7 @@ class FedLink:
         self.node, self.agent, self.m = node, agent, warehouse_id
         self.timeout_s = float(opts["fed.wait_timeout_s"])
         arch = agent_architecture(agent)
+        convert_fed.check_fits(arch)  # the wire format's bound (ModelWeights.msg)
         key = server_key = None
         if opts["fed.keys_dir"]:
             keys = Path(opts["fed.keys_dir"])
@@ -60,24 +71,36 @@ class FedLink:
         self.steps_at_sync = agent.steps
         group = MutuallyExclusiveCallbackGroup()
         self.pub = node.create_publisher(ModelWeightsMsg, "/fed/local_weights", qos.FED_UPDATES)
-        node.create_subscription(FedRound, "/fed/round", self.on_round, qos.LATCHED,
+        self.status_pub = node.create_publisher(String, "fed_status", qos.LATCHED)
+        node.create_subscription(FedRound, "/fed/round", self.on_round, qos.LATCHED_READER,
                                  callback_group=group)
         node.create_subscription(ModelWeightsMsg, "/fed/global_weights", self.on_global,
-                                 qos.LATCHED, callback_group=group)
+                                 qos.LATCHED_READER, callback_group=group)
 
     # Federation callbacks (their own thread) ----------------------------------------
     def on_round(self, msg: FedRound) -> None:
         ann = convert_fed.msg_to_round(msg)
         with self.cond:
-            resend = self.rounds.announce(ann)
-            if resend is not None:
-                self.publish(resend)   # the server restarted inside the round
-            self.cond.notify_all()
+            rejection = self.client.check_round(ann, self.rounds, time.time())
+            if rejection is None:
+                resend = self.rounds.announce(ann)
+                if resend is not None:
+                    self.publish(resend)   # the server restarted inside the round
+                self.cond.notify_all()
+        if rejection is not None:
+            self.node.log.warning(f"round_{rejection.code}",
+                                  f"round announcement refused: {rejection}")
+        self.publish_status()
 
     def on_global(self, msg: ModelWeightsMsg) -> None:
+        self.take_global(msg)
+        self.publish_status()
+
+    def take_global(self, msg: ModelWeightsMsg) -> None:
         try:
             weights = convert_fed.msg_to_weights(msg, self.max_bytes)
         except ValueError as e:
+            self.client.rejected["oversized"] += 1
             self.node.log.warning("global_oversized", f"global model refused: {e}")
             return
         rejection = self.client.accept_global(weights)
@@ -88,6 +111,14 @@ class FedLink:
         with self.cond:
             self.latest = weights
             self.cond.notify_all()
+
+    def publish_status(self) -> None:
+        c, ann = self.client, self.rounds.announcement
+        self.status_pub.publish(String(data=json.dumps({
+            "warehouse": self.m, "version": c.version,
+            "round": None if ann is None else ann.round,
+            "refused_globals": {k: n for k, n in c.rejected.items() if n},
+            "refused_rounds": {k: n for k, n in c.rejected_rounds.items() if n}})))
 
     # Barriers (the report callback's thread) ----------------------------------------
     def wait_for(self, what: str, predicate) -> bool:

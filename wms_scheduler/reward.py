@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim_warehouse.config import ConfigError
+
 REWARD_KINDS = ("paper", "neg_queue")
 Q_ZERO_CLIP = 0.5
 
@@ -32,6 +34,17 @@ class RewardConfig:
         for key in ("k1", "k2"):
             if not getattr(self, key) > 0:
                 raise ValueError(f"reward.{key}: {getattr(self, key)!r}: must be > 0")
+
+    @classmethod
+    def from_params(cls, params: dict) -> RewardConfig:
+        """From node parameters (reward.kind, reward.k1, reward.k2; defaults for the rest);
+        ConfigError naming a bad value."""
+        d = cls()
+        try:
+            return cls(params.get("reward.kind", d.kind), float(params.get("reward.k1", d.k1)),
+                       float(params.get("reward.k2", d.k2)))
+        except (ValueError, TypeError) as e:
+            raise ConfigError(str(e)) from None
 
 
 def reward(cfg: RewardConfig, dispatched: np.ndarray, queue_after: np.ndarray) -> np.ndarray:

@@ -18,3 +18,9 @@ uint32 queue_retrieval          # waiting retrieval tasks after the arrivals
 uint64 rejected_assignments     # assignments refused (busy or unknown robot, task not waiting, wrong slot)
 uint64 missed_slots             # lockstep slots that timed out without assignments
 string[] rejection_reasons      # why assignments for the previous slot were refused, one per refusal
+                                # (at most sim_warehouse.world.MAX_REASONS; the rest are counted only)
+# Messages, not assignments: a refused AssignmentArray may hold no assignment at all.
+uint64 refused_decisions        # AssignmentArrays refused whole: malformed, for another slot, or a
+                                # second one for a slot (their assignments count in rejected_assignments)
+uint64 extra_publisher_slots    # slots during which report or assignments had more than one publisher:
+                                # only this sim and its WMS should publish them (a peer injecting?)

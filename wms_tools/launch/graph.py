@@ -155,13 +155,7 @@ def check_wms_params(params: dict, federated: bool) -> None:
     from wms_scheduler.reward import RewardConfig
 
     cfg = WarehouseConfig.from_params(params)
-    default = RewardConfig()
-    try:
-        RewardConfig(params.get("reward.kind", default.kind),
-                     float(params.get("reward.k1", default.k1)),
-                     float(params.get("reward.k2", default.k2)))
-    except (ValueError, TypeError) as e:
-        raise ConfigError(str(e)) from None
+    RewardConfig.from_params(params)
     make_wms_policy({k: params.get(k, d) for k, d in POLICY_PARAMS.items()}, cfg,
                     federated=federated)
 
@@ -169,11 +163,10 @@ def check_wms_params(params: dict, federated: bool) -> None:
 def check_fed_server_params(params: dict) -> None:
     """What fed_server/node.py's make_core checks at start-up (keys and a checkpoint to
     resume from are loaded). ConfigError."""
-    from fed_server.server_params import ServerParams
-    from wms_scheduler.federated import server_initial_model
+    from fed_server.node import make_core
 
     try:
-        ServerParams.from_params(params).core(*server_initial_model(params))
+        make_core(params)
     except ConfigError as e:
         raise ConfigError(f"fed_server: {e}") from None
 
