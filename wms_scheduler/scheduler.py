@@ -18,9 +18,10 @@ message carries no sender, so these are the reports that would let one displace 
 - contradiction: the next slot, but its waiting list disagrees with the decision just made
   or its arrivals are tasks known before (the sim numbers tasks as they arrive), although
   the sim's counters say it refused nothing and missed nothing.
-The sim's own stream never trips them; a spoofed report costs the sim at most one slot run
-idle. What still gets through: a forged report that is consistent and comes first (no
-message identifies its publisher in rclpy; the node counts the publishers on `report`).
+In a clean run the sim's own reports never trip them. What still gets through is a forged
+report that is consistent and comes first (rclpy names no publisher per message; the node
+counts the publishers on `report`); the WMS is back on the sim's stream a slot or two later
+(a slot it refuses runs idle after the sim's lockstep_timeout_s).
 """
 
 from __future__ import annotations
