@@ -51,8 +51,10 @@ def test_ros_graph_gives_the_in_process_trajectory(tmp_path, policy):
                                  lockstep_timeout_s=30.0),
                     env, tmp_path / "sim.log")
         try:
-            assert spin_until(executor, lambda: len(queue) >= SLOTS, timeout=60), (
-                (tmp_path / "sim.log").read_text())
+            # both topics: DDS orders neither against the other, so the last report may
+            # come after the last queue state
+            assert spin_until(executor, lambda: len(queue) >= SLOTS and len(reports) >= SLOTS,
+                              timeout=60), (tmp_path / "sim.log").read_text()
             assert sim.wait(20) == 0
         finally:
             stop(sim, wms)
