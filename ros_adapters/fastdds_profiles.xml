@@ -60,7 +60,7 @@ this: it limits one datagram, and a writer fragments a sample into datagrams of 
       <historyMemoryPolicy>PREALLOCATED</historyMemoryPolicy>
     </data_reader>
 
-    <!-- FedRound is bounded too (msg_defs/msg/FedRound.msg); a WMS's reader keeps 16 -->
+    <!-- FedRound is bounded too (msg_defs/msg/FedRound.msg); a WMS's reader keeps 64 -->
     <data_reader profile_name="/fed/round">
       <qos>
         <data_sharing><kind>OFF</kind></data_sharing>

@@ -18,10 +18,12 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 #: The readers of LATCHED topics. On a keyless topic the reader's KEEP_LAST depth is shared
 #: by all writers: at depth 1 one refused sample arriving before the callback took the
 #: genuine one replaced it (a 50 Hz flood of junk globals made every round run into its
-#: deadline; one replayed global made a WMS miss the genuine one). At 16 a flood must land
-#: 16 samples inside one callback's latency (refusing one takes about a ms), and the
-#: memory it can hold stays bounded: 16 of ModelWeights' bounded size (about 1 MB each).
-LATCHED_READER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
+#: deadline; one replayed global made a WMS miss the genuine one). Refusing one takes about
+#: a ms, but a busy WMS's federation thread may not run for a few hundred ms (the GIL, two
+#: cores): at 16, a 50 Hz flood still overflowed a reader now and then. 64 holds over a
+#: second of it, and bounds what junk can hold: 64 of FedRound's bounded size (2 kB) or of
+#: ModelWeights' (1.1 MB: at most 70 MB, and only under a flood of the largest).
+LATCHED_READER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64,
                             reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 

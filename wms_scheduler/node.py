@@ -17,10 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from rclpy.executors import (
-    MultiThreadedExecutor,
-    SingleThreadedExecutor,
-)
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from wms_msgs.msg import AssignmentArray, QueueState, WarehouseReport
 
@@ -143,8 +140,9 @@ class WmsScheduler(Node):
 def main(args=None) -> int:
     def body():
         node = WmsScheduler()
-        # federated: the round callbacks must run while the report callback waits
-        executor = MultiThreadedExecutor(2) if node.fed else SingleThreadedExecutor()
+        # single-threaded even when federated: FedLink spins the federation's node in a
+        # thread of its own, so its callbacks run while the report callback waits
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
 

@@ -6,10 +6,13 @@ Selected in the latest announced round n, it sends its weights on /fed/local_wei
 waits for the global model of round n (version n + 1) and loads it; not selected, it waits
 for the announcement of round n + 1. The barrier is inside the report callback, before the
 slot's action, so a lockstep sim waits with it (give the sim a lockstep_timeout_s longer
-than a round). The federation callbacks run in their own callback group on a
-multi-threaded executor, so they arrive while the report callback waits. Before its first
-decision the WMS loads the latest global model (version 0 is the server's common
-initialisation; a WMS that restarts or joins late gets the newest one from the
+than a round). The federation's topics live on a node of their own, `<name>_fed`, spun by
+a single-threaded executor in a thread of its own, so their callbacks arrive while the
+report callback waits (rclpy's MultiThreadedExecutor, which hands every message to a
+worker thread, kept up with about 20 messages a second: a 50 Hz flood of junk overflowed
+the readers). An exception in them ends the node, as one in any callback does. Before
+its first decision the WMS loads the latest global model (version 0 is the server's
+common initialisation; a WMS that restarts or joins late gets the newest one from the
 transient-local topic).
 
 Untrusted input costs nothing: an announcement is taken only when signed by the server
@@ -24,11 +27,13 @@ round taken, refusals by code), published after every message of /fed/round or
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
 from pathlib import Path
 
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
 from std_msgs.msg import String
 from wms_msgs.msg import FedRound
 from wms_msgs.msg import ModelWeights as ModelWeightsMsg
@@ -69,13 +74,41 @@ class FedLink:
         self.latest: ModelWeights | None = None      # the newest accepted global model
         self.loaded_version: int | None = None
         self.steps_at_sync = agent.steps
-        group = MutuallyExclusiveCallbackGroup()
-        self.pub = node.create_publisher(ModelWeightsMsg, "/fed/local_weights", qos.FED_UPDATES)
-        self.status_pub = node.create_publisher(String, "fed_status", qos.LATCHED)
-        node.create_subscription(FedRound, "/fed/round", self.on_round, qos.LATCHED_READER,
-                                 callback_group=group)
-        node.create_subscription(ModelWeightsMsg, "/fed/global_weights", self.on_global,
-                                 qos.LATCHED_READER, callback_group=group)
+        # the command line's remappings and parameters are the main node's
+        fed = Node(f"{node.get_name()}_fed", namespace=node.get_namespace(),
+                   context=node.context, use_global_arguments=False,
+                   start_parameter_services=False)
+        self.pub = fed.create_publisher(ModelWeightsMsg, "/fed/local_weights", qos.FED_UPDATES)
+        self.status_pub = fed.create_publisher(String, "fed_status", qos.LATCHED)
+        fed.create_subscription(FedRound, "/fed/round", self.on_round, qos.LATCHED_READER)
+        fed.create_subscription(ModelWeightsMsg, "/fed/global_weights", self.on_global,
+                                qos.LATCHED_READER)
+        self.failed: BaseException | None = None
+        self.reraise = node.create_guard_condition(self.raise_failure)
+        self.executor = SingleThreadedExecutor(context=node.context)
+        self.executor.add_node(fed)
+        # the report callback runs Python without pause in lockstep: at the default 5 ms
+        # switch interval each of this thread's waits for the GIL could take that long, and
+        # under a 50 Hz flood it fell seconds behind (and its readers overflowed)
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
+        threading.Thread(target=self.spin, name="federation", daemon=True).start()
+
+    def spin(self) -> None:
+        try:
+            self.executor.spin()
+        except (ExternalShutdownException, ShutdownException):
+            pass   # the node is shutting down
+        except BaseException as e:   # a bug: end the node from its main thread
+            if not self.node.context.ok():
+                return   # torn down under the executor while shutting down
+            with self.cond:
+                self.failed = e
+                self.cond.notify_all()   # a barrier waiting raises it
+            self.reraise.trigger()       # an idle executor raises it
+
+    def raise_failure(self) -> None:
+        if self.failed is not None:
+            raise RuntimeError("the federation callbacks failed") from self.failed
 
     # Federation callbacks (their own thread) ----------------------------------------
     def on_round(self, msg: FedRound) -> None:
@@ -123,7 +156,9 @@ class FedLink:
     # Barriers (the report callback's thread) ----------------------------------------
     def wait_for(self, what: str, predicate) -> bool:
         with self.cond:
-            if self.cond.wait_for(predicate, timeout=self.timeout_s):
+            if self.cond.wait_for(lambda: self.failed is not None or predicate(),
+                                  timeout=self.timeout_s):
+                self.raise_failure()
                 return True
         self.node.get_logger().warning(f"no {what} within fed.wait_timeout_s "
                                        f"({self.timeout_s:.0f} s): training on locally")

@@ -2,7 +2,7 @@
 #
 # Every field is bounded (as in ModelWeights.msg; a stamp instead of the unbounded Header),
 # so a reader whose history is PREALLOCATED (ros_adapters/fastdds_profiles.xml) refuses a
-# larger sample at the transport: a WMS's reader holds 16 of them (ros_adapters/qos.py).
+# larger sample at the transport: a WMS's reader holds 64 of them (ros_adapters/qos.py).
 
 builtin_interfaces/Time stamp      # when it was announced (wall clock)
 uint32 round                       # from 0
