@@ -51,16 +51,21 @@ def main(argv: list[str]) -> int:
         print(f"wms test: setup failed: {err}", file=sys.stderr)
         return 1
     root = str(workspace.ROOT)
-    print("$ ruff check .", flush=True)
-    ruff = subprocess.run([sys.executable, "-m", "ruff", "check", "."], cwd=root).returncode
-    # The layer contract (.importlinter): each layer imports only the layers below it.
-    print("$ lint-imports", flush=True)
-    layers = subprocess.run([str(workspace.VENV / "bin" / "lint-imports"), "--no-cache",
-                             "--no-logo"],
-                            cwd=root).returncode
-    # The type checker over the cores and the ROS adapters (mypy.ini says which).
-    print("$ mypy", flush=True)
-    types = subprocess.run([sys.executable, "-m", "mypy"], cwd=root).returncode
+    # The lint before the tests: each (what is printed, the command, what failed).
+    checks = [
+        ("ruff check .", [sys.executable, "-m", "ruff", "check", "."], "ruff check failed"),
+        # the layer contract (.importlinter): each layer imports only the layers below it
+        ("lint-imports", [str(workspace.VENV / "bin" / "lint-imports"), "--no-cache",
+                          "--no-logo"], "the import contract is broken"),
+        # the type checker over the cores and the ROS adapters (mypy.ini says which)
+        ("mypy", [sys.executable, "-m", "mypy"], "mypy found type errors"),
+    ]
+    failed = []
+    for shown, cmd, why in checks:
+        print(f"$ {shown}", flush=True)
+        rc = subprocess.run(cmd, cwd=root).returncode
+        if rc:
+            failed.append((rc, f"{why} (exit {rc}): see {shown.split()[0]} above"))
     if fast:
         pytest_args = ["-m", FAST_MARKERS, *(argv or FAST_PYTEST_ARGS)]
     else:
@@ -68,12 +73,7 @@ def main(argv: list[str]) -> int:
     shown = " ".join(f"'{a}'" if " " in a else a for a in pytest_args)
     print(f"$ pytest {shown}", flush=True)
     pytest = subprocess.run([sys.executable, "-m", "pytest", *pytest_args], cwd=root).returncode
-    if ruff:
-        print(f"wms test: ruff check failed (exit {ruff})", file=sys.stderr)
-    if layers:
-        print(f"wms test: the import contract is broken (exit {layers}): see lint-imports above",
-              file=sys.stderr)
-    if types:
-        print(f"wms test: mypy found type errors (exit {types}): see mypy above", file=sys.stderr)
+    for _, line in failed:
+        print(f"wms test: {line}", file=sys.stderr)
     # A process killed by signal N reports -N: count it as the shell does (128 + N).
-    return max(rc if rc >= 0 else 128 - rc for rc in (ruff, layers, types, pytest))
+    return max(rc if rc >= 0 else 128 - rc for rc in [pytest, *(rc for rc, _ in failed)])
