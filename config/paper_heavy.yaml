@@ -36,6 +36,11 @@
 # lambda = 0.875 mu, split evenly between storage and retrieval and rounded to 0.1/min:
 # rho = 0.875, 0.883, 0.875 (0.87-0.89). The training rates of config/paper.yaml (3, 4, 5
 # tasks/min) give rho = 0.60, 0.48, 0.50, where every sensible policy keeps the queue near 0.
+# That rho is continuous-time. The engine frees a robot only at a decision, so a task holds
+# it for ceil(X / slot_s) slots: with the 5 s slot a task takes about half a slot longer
+# (AGVs of warehouse 2: 59.0 s against 56.5 s) and the effective load is rho = 0.894, 0.915,
+# 0.913 (`./wms analyze --preset paper_heavy`, row "rho with the 5 s slot", JSON
+# rho_slotted; sim_warehouse.theory.slotted_rho); with slot_s 0.25 s it is 0.875-0.884.
 /warehouse_1/**:
   ros__parameters:
     warehouse_id: 1

@@ -12,7 +12,10 @@ model before it hears of the next round. `/fed/status` (std_msgs/String, latched
 The initial model (version 0) is a fresh ``PPO(observation_size(observation, n_robots),
 [3] * n_robots, PPOConfig(seed=init_seed, network=network))``, so every WMS starts from the
 same weights (``wms_scheduler.federated.server_initial_model``: the agent decides what
-travels; the core sees named arrays only). With `checkpoint` set the server resumes from it
+travels; the core sees named arrays only), or with `initial_model` set the policy and value
+weights of that checkpoint, a trained model to federate on from: read without unpickling
+(a parameter anyone on the domain can set) and refused, one line naming what differs, when
+it does not fit that agent. With `checkpoint` set the server resumes from it
 (same round, same selection, the global it held) and saves it at every round boundary;
 `rounds` > 0 exits 0 after that many rounds. `keys_dir` holds `fed_server.key` and
 `allowed_keys` (`./wms keys`); empty runs unsigned (digest checks only).

@@ -177,34 +177,37 @@ class BatchEngine:
         # 1. decision
         d = self.queues.dispatch(actions, ~self.busy)
         queue_after = self.queues.length.copy()
-        # 2. service times from the routes
-        go = d.kind != IDLE
-        route, end_row, end_col = travel.route_m(self.layout, d.kind, self.row, self.col,
-                                                 d.row, d.col)
-        service = route / self.speed + self.pick_place
-        if self.exponential.any():
+        # 2. service times from the routes, for the dispatched robots only
+        env, robot = np.nonzero(d.kind)
+        kind = d.kind[env, robot]
+        route, end_row, end_col = travel.route_m(self.layout, kind, self.row[env, robot],
+                                                 self.col[env, robot], d.row[env, robot],
+                                                 d.col[env, robot])
+        service = route / self.speed[env, robot] + self.pick_place[env, robot]
+        if self.exponential.any():   # drawn for every robot: the stream stays the same
             draws = self.rng.exponential(1.0, size=(self.n, self.k)) * self.exp_mean_s
-            service = np.where(self.exponential[:, None], draws, service)
-        self.busy |= go
-        self.remaining_s = np.where(go, service, self.remaining_s)
-        self.service_s = np.where(go, service, self.service_s)
-        self.wait_s = np.where(go, now - d.arrival_s, self.wait_s)
-        self.task_id = np.where(go, d.task_id, self.task_id)
-        self.task_kind = np.where(go, d.kind, self.task_kind)
-        self.row = np.where(go, end_row, self.row).astype(np.int16)
-        self.col = np.where(go, end_col, self.col).astype(np.int16)
+            service = np.where(self.exponential[env], draws[env, robot], service)
+        self.busy[env, robot] = True
+        self.remaining_s[env, robot] = service
+        self.service_s[env, robot] = service
+        self.wait_s[env, robot] = now - d.arrival_s[env, robot]
+        self.task_id[env, robot] = d.task_id[env, robot]
+        self.task_kind[env, robot] = kind
+        self.row[env, robot] = end_row
+        self.col[env, robot] = end_col
         # 3. time runs one slot
-        self.remaining_s = np.where(self.busy, self.remaining_s - self.slot_s, 0.0)
-        done = self.busy & (self.remaining_s <= _EPS_S)
-        done_env, done_robot = np.nonzero(done)
-        done_kind = self.task_kind[done]
-        completed = np.stack([(done & (self.task_kind == STORAGE)).sum(1),
-                              (done & (self.task_kind == RETRIEVAL)).sum(1)], axis=1)
-        done_fields = (self.task_id[done], done_kind, self.service_s[done], self.wait_s[done])
-        self.busy &= ~done
-        self.remaining_s[done] = 0.0
-        self.task_id[done] = 0
-        self.task_kind[done] = IDLE
+        self.remaining_s -= self.slot_s
+        self.remaining_s[~self.busy] = 0.0
+        done_env, done_robot = np.nonzero(self.busy & (self.remaining_s <= _EPS_S))
+        done_kind = self.task_kind[done_env, done_robot]
+        completed = np.zeros((self.n, 2), np.int64)
+        np.add.at(completed, (done_env, done_kind.astype(np.int64) - 1), 1)
+        done_fields = (self.task_id[done_env, done_robot], done_kind,
+                       self.service_s[done_env, done_robot], self.wait_s[done_env, done_robot])
+        self.busy[done_env, done_robot] = False
+        self.remaining_s[done_env, done_robot] = 0.0
+        self.task_id[done_env, done_robot] = 0
+        self.task_kind[done_env, done_robot] = IDLE
         # 4. arrivals during the slot
         arrivals, arrival_fields = self._arrive(now)
         self.queues.push(*arrival_fields)

@@ -122,31 +122,37 @@ class TaskQueues:
         """Give each free robot asking for a kind the next task of that kind (FCFS).
 
         actions: (N, K) IDLE/STORAGE/RETRIEVAL requests; free: (N, K) bool.
+        Only the granted robots are gathered (a few per slot of N x K): at N = 1024 the
+        dense gathers were most of a slot's cost.
         """
         actions = np.asarray(actions)
-        asked = (actions != IDLE)
         want = np.where(free, actions, IDLE)
-        rank = np.zeros(want.shape, np.int64)  # 0-based rank among robots asking the same kind
-        granted = np.zeros(want.shape, bool)
         length = self.length
+        # a robot asking for kind k is granted if fewer robots before it asked for k
+        # than k's queue holds; its rank among them picks its task
+        rank = np.zeros(want.shape, np.int64)
+        granted = np.zeros(want.shape, bool)
         for i, k in enumerate((STORAGE, RETRIEVAL)):
             is_kind = want == k
             r = np.cumsum(is_kind, axis=1) - 1
             ok = is_kind & (r < length[:, i : i + 1])
-            rank = np.where(ok, r, rank)
+            np.copyto(rank, r, where=ok)
             granted |= ok
-        kind = np.where(granted, want, IDLE)
-        q = np.clip(kind - 1, 0, 1)
-        env = np.arange(self.n)[:, None]
-        slot = (self.head[env, q] + rank) % self.capacity
-        pick = lambda a: np.where(granted, a[env, q, slot], 0)  # noqa: E731
-        result = Dispatch(
-            kind=kind.astype(np.int8),
-            task_id=pick(self.task_id),
-            row=pick(self.row),
-            col=pick(self.col),
-            arrival_s=np.where(granted, self.arrival_s[env, q, slot], 0.0),
-            refused=(asked & ~granted).sum(1),
-        )
-        self.head += result.counts
+        env, robot = np.nonzero(granted)
+        kind_g = want[env, robot]
+        q = kind_g.astype(np.int64) - 1
+        slot = (self.head[env, q] + rank[env, robot]) % self.capacity
+        kind = np.zeros(want.shape, np.int8)
+        kind[env, robot] = kind_g
+
+        def pick(a: np.ndarray, dtype) -> np.ndarray:
+            out = np.zeros(want.shape, dtype)
+            out[env, robot] = a[env, q, slot]
+            return out
+
+        result = Dispatch(kind=kind, task_id=pick(self.task_id, np.int64),
+                          row=pick(self.row, np.int16), col=pick(self.col, np.int16),
+                          arrival_s=pick(self.arrival_s, np.float64),
+                          refused=((actions != IDLE) & ~granted).sum(1))
+        np.add.at(self.head, (env, q), 1)
         return result

@@ -27,6 +27,11 @@ What the formulas are, measured on the paper's layout (DESIGN section 2):
   the engine's route model at 50/50 (0.07-0.14 within each (start, kind) case, the rest
   from mixing them), 0.09 for eq 6's single block -> item -> station route.
 * Eq 1 (Lee and Longton) with a rate-matched homogeneous M/M/K: K servers of rate mu/K.
+* Slotting. Every formula here is continuous-time. The engine decides once per slot, so a
+  task holds its robot for ceil(X / slot_s) whole slots (:func:`slotted_service_means_s`):
+  the load with the slot (:func:`slotted_rho`) is higher, 0.915 against 0.883 for
+  paper_heavy's warehouse 2 at 5 s. The queues are time averages, what the runner's
+  ``time_avg_queue`` measures, not its after-decision ``mean_queue``.
 """
 
 from __future__ import annotations
@@ -162,6 +167,31 @@ def service_means_s(cfg: WarehouseConfig, model: str = "route") -> np.ndarray:
     else:
         raise ValueError(f"model {model!r}: expected one of {', '.join(SERVICE_MEAN_MODELS)}")
     return route / cfg.speeds_mps + cfg.pick_place_s
+
+
+_BOUNDARY_S = 1e-9  # the engine's tolerance: a task this close to a boundary ends on it
+
+
+def slotted_service_means_s(cfg: WarehouseConfig, slot_s: float | None = None) -> np.ndarray:
+    """E[ceil(X_k / slot_s) slot_s] [s] of every robot, fleet order (slot_s: the config's).
+
+    The engine frees a robot only at a decision, so a task holds it for a whole number of
+    slots (a task ending exactly on a boundary frees it there). Route model: exact over the
+    long-run route distribution; exponential model: ceil(X / slot_s) is geometric, mean
+    slot_s / (1 - exp(-slot_s / E[X])).
+    """
+    slot = cfg.slot_s if slot_s is None else float(slot_s)
+    if cfg.service_model == "exponential":
+        return slot / -np.expm1(-slot / service_means_s(cfg, "route"))
+    lengths, probs = _route_distribution(cfg.layout, storage_fraction(cfg))
+    x = lengths[None, :] / cfg.speeds_mps[:, None] + cfg.pick_place_s[:, None]
+    return np.ceil((x - _BOUNDARY_S) / slot) * slot @ probs
+
+
+def slotted_rho(cfg: WarehouseConfig, slot_s: float | None = None) -> float:
+    """lambda / sum_k 1 / E[ceil(X_k / slot_s) slot_s]: the load with the slot."""
+    lam = float(cfg.rate_per_s.sum())
+    return lam / float((1.0 / slotted_service_means_s(cfg, slot_s)).sum())
 
 
 def service_scvs(cfg: WarehouseConfig) -> np.ndarray:
@@ -420,6 +450,7 @@ def warehouse_analysis(cfg: WarehouseConfig) -> dict:
     fleet = np.array(cfg.fleet)
     means = {m: service_means_s(cfg, m) for m in SERVICE_MEAN_MODELS}
     scvs = service_scvs(cfg)
+    slotted = slotted_service_means_s(cfg)
     types: list[dict[str, Any]] = []
     for t in kinds:
         k = int(np.flatnonzero(fleet == t)[0])
@@ -430,6 +461,7 @@ def warehouse_analysis(cfg: WarehouseConfig) -> dict:
             "pick_place_s": float(cfg.pick_place_s[k]),
             "mean_service_s": {m: float(means[m][k]) for m in SERVICE_MEAN_MODELS},
             "mu_per_s": {m: float(1 / means[m][k]) for m in SERVICE_MEAN_MODELS},
+            "slotted_mean_service_s": float(slotted[k]),
             "scv": float(scvs[k]),
         })
     counts = [d["count"] for d in types]
@@ -461,6 +493,9 @@ def warehouse_analysis(cfg: WarehouseConfig) -> dict:
             "eq6_route_scv": eq6_route_scv(lay),
         },
         **blocks_of["route"],
+        "slot_s": cfg.slot_s,
+        "mu_slotted_per_min": float((60 / slotted).sum()),
+        "rho_slotted": slotted_rho(cfg),
         "eq6": blocks_of["eq6"],
         "eq6_exact": blocks_of["eq6_exact"],
         "warnings": [],

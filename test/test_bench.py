@@ -17,7 +17,7 @@ from wms_tools.launch import workspace
 ROOT = workspace.ROOT
 SIMULATORS = ("engine", "simpy", "ciw")
 MODELS = ("route", "exponential")
-TRAINERS = ("ours_batched", "ours_gym", "sb3_maskable", "sb3_ppo")
+TRAINERS = ("ours_batched", "ours_fast", "ours_gym", "sb3_maskable", "sb3_ppo")
 
 
 # One ./wms bench --quick feeds the tests of its JSON, marked ros: its ros and fed sections
@@ -194,6 +194,25 @@ def test_ppo_section(quick):
     assert t["speedup_met"] == (t["speedup"] >= 3.0)
     assert t["learning"] in ("same", "ours_better", "ours_worse", "unknown")
     assert t["met"] == (t["speedup_met"] and t["learning"] in ("same", "ours_better"))
+    # ours_fast: the same copies and rollouts, the fast profile's update
+    fast = p["runs"]["ours_fast"]
+    assert fast["env_steps"] == p["runs"]["ours_batched"]["env_steps"]
+    th = p["throughput"]
+    assert set(th["ours"]) == {"mlp_n8", "mlp_n1024", "per_robot_n8", "per_robot_n1024"}
+    assert set(th["peers"]) == {"sb3_maskable_n8", "sb3_maskable_n1024"}
+    for name, r in th["ours"].items():
+        assert r["env_steps"] == r["envs"] * r["rollout_steps"] * (1 if quick["quick"] else 3)
+        split = r["time_split_s"]
+        assert set(split) == {"engine", "observation", "forward_sampling", "update", "other"}
+        assert all(v > 0 for k, v in split.items() if k != "other"), (name, split)
+        # the parts are timed inside the whole: they cannot add up to more
+        assert sum(v for k, v in split.items() if k != "other") <= r["wall_s"]
+        _positive(r["update_gflops_per_s"], f"{name} GFLOP/s")
+        assert r["update_gflops_per_s"] < th["matmul_gflops_1_thread"]["ceiling"] * 1.5
+        assert 0 < r["peak_rss_bytes"] < 4e9
+    target = th["target"]
+    assert target["env_steps_per_s_met"] == (target["env_steps_per_s"] >= 30_000)
+    assert target["engine_met"] == (target["engine_slots_per_s"] >= 1_000_000)
 
 
 def test_learning_verdict():
@@ -218,10 +237,10 @@ def test_sb3_gets_our_network_and_objective():
 
     from wms_scheduler.env import WarehouseEnv
     from wms_scheduler.ppo import PPO
-    from wms_tools.bench.ppo import ppo_config, sb3_kwargs, sb3_normalizer
+    from wms_tools.bench.ppo import RunSpec, ppo_config, sb3_kwargs, sb3_normalizer
 
     cfg = load_preset("paper")[0]
-    c = ppo_config(0)
+    c = ppo_config(RunSpec(trainer="sb3_maskable"))
     kw = sb3_kwargs(c)
     venv = sb3_normalizer(DummyVecEnv([lambda: WarehouseEnv(cfg)] * 2), c)
     model = MaskablePPO("MlpPolicy", venv, **kw)
@@ -342,3 +361,17 @@ def test_bad_usage_exits_2():
     run = subprocess.run([str(ROOT / "wms"), "bench", "--replications", "1"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and "--replications" in run.stderr
+
+
+def test_update_flops_are_three_forward_passes_of_the_table_i_network():
+    from wms_scheduler.ppo import PPO, PPOConfig
+    from wms_tools.bench.throughput import update_flops
+
+    k = 10
+    agent = PPO(6 + k, [3] * k, PPOConfig(num_minibatches=4, update_epochs=3))
+    # multiply-adds per sample: policy 16-128-128-128-30, value 16-128-128-128-1
+    macs = 16 * 128 + 2 * 128 * 128 + 128 * 3 * k + 16 * 128 + 2 * 128 * 128 + 128
+    per_sample = update_flops(agent, 4096) / (4096 * 3)
+    # forward 2 x macs; backward: the weights' and the inputs' gradients, 4 x macs, less
+    # the first layers' input gradients (the observation needs none)
+    assert 6 * macs - 4 * 16 * 128 <= per_sample <= 6 * macs

@@ -15,7 +15,12 @@ import numpy as np
 import pytest
 
 from sim_warehouse.config import load_preset
-from sim_warehouse.theory import service_means_s, warehouse_analysis
+from sim_warehouse.theory import (
+    service_means_s,
+    slotted_rho,
+    slotted_service_means_s,
+    warehouse_analysis,
+)
 from wms_scheduler.evaluation import (
     EVAL_SEED_BASE,
     METRICS,
@@ -53,6 +58,8 @@ def test_utilisation_and_throughput_match_closed_forms():
     est = res.estimates
     assert res.slots == cfg.episode_slots - 120
     util = lam * delta / (1 - math.exp(-delta / m)) / k
+    assert util == pytest.approx(lam * slotted_service_means_s(cfg)[0] / k, rel=1e-12)
+    assert util == pytest.approx(slotted_rho(cfg), rel=1e-12)
     assert _within(est["utilization"], util)
     # negative controls: unslotted rho = lam m / K (2.7% lower) and a rate 10% off
     assert not _within(est["utilization"], lam * m / k)
@@ -64,6 +71,38 @@ def test_utilisation_and_throughput_match_closed_forms():
     assert 0 < est["utilization"].half_width < 0.03 * est["utilization"].mean
     (short,) = evaluate([cfg], fcfs_fastest, episodes=20, seed=0, warmup=120)
     assert short.estimates["utilization"].half_width > est["utilization"].half_width
+
+
+def test_route_model_utilisation_is_the_slot_rounded_load():
+    # The same identity under the route model: a task holds its robot for ceil(X / delta)
+    # slots, X = route / v over the long-run route distribution (identical robots under
+    # fcfs_fastest serve i.i.d. kinds), so utilisation = lam E[ceil(X / delta) delta] / K,
+    # which is slotted_rho. Negative control: the load without the slot, 4% lower.
+    cfg = W2.replace(fleet=("AGV",) * 10, rate_storage_per_min=4.0, rate_retrieval_per_min=4.0)
+    (res,) = evaluate([cfg], fcfs_fastest, episodes=100, seed=0, warmup=120)
+    util = res.estimates["utilization"]
+    assert _within(util, slotted_rho(cfg))
+    assert not _within(util, rho_of(cfg))
+    assert slotted_rho(cfg) > rho_of(cfg) * 1.03
+
+
+def test_time_average_queue_is_arrival_rate_times_wait():
+    # Little's law, Lq = lambda W: the time integral of the number waiting is the total time
+    # tasks wait, so the time average (queue after each decision held for the slot, plus
+    # each arrival's wait to the slot's end) is the arrival rate times the mean wait, up to
+    # the tasks still waiting when an episode ends. The after-decision count is not: it
+    # misses about lambda slot_s / 2 tasks, far more than the interval on paper.yaml.
+    for cfg, res in zip(PAPER, evaluate(PAPER, fcfs_fastest, episodes=30, seed=0)):
+        est, s = res.estimates, res.samples
+        little = float(cfg.rate_per_s.sum()) * est["mean_wait_s"].mean
+        assert _within(est["time_avg_queue"], little), cfg.name
+        assert not _within(est["time_avg_queue"], est["mean_queue"].mean), cfg.name
+        # episode by episode, with the measured arrival rate: equal but for the end
+        measured = s["arrival_rate_per_min"] / 60 * s["mean_wait_s"]
+        np.testing.assert_allclose(s["time_avg_queue"], measured, atol=0.02)
+        # the time average over a slot is the after-decision count plus the arrivals' share
+        assert est["time_avg_queue"].mean - est["mean_queue"].mean == pytest.approx(
+            float(cfg.rate_per_s.sum()) * cfg.slot_s / 2, rel=0.2)
 
 
 def test_mean_queue_and_wait_obey_littles_law():
@@ -251,4 +290,23 @@ def test_help_documents_every_json_key_and_the_table_prints(capsys):
                 "theory", "rates_override"]:
         assert key in out, key
     rc, out, _ = _cli(capsys, "--policy", "longest_queue", "--episodes", "2")
-    assert rc == 0 and "warehouse_3" in out and "mean queue" in out
+    assert rc == 0 and "warehouse_3" in out
+    # which queue is which, and theory beside the time average; an 80-column terminal
+    assert "queue after decision" in out and "queue, time average" in out
+    assert "theory Lq: eq 7" in out and "compare it with the time average" in out
+    assert max(len(line) for line in out.splitlines()) <= 80
+
+
+def test_against_gives_the_paired_difference_per_episode(capsys):
+    def run(*extra):
+        assert cmd_evaluate.main(["--policy", "fcfs_fastest", "--preset", "paper_heavy",
+                                  "--episodes", "6", "--json", *extra]) == 0
+        return json.loads(capsys.readouterr().out)["warehouses"]
+
+    alone, nearest = run(), run("--against", "nearest")
+    itself = run("--against", "fcfs_fastest")
+    for a, b, c in zip(alone, nearest, itself):
+        assert c["minus_against"]["mean_queue"]["mean"] == 0.0     # the same episodes
+        d = b["minus_against"]["mean_queue"]
+        assert d["mean"] > 0 and d["ci_half_width"] > 0      # nearest queues less here
+        assert b["mean_queue"] == a["mean_queue"]            # --against changes nothing else

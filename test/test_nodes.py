@@ -205,7 +205,8 @@ def test_parameter_changes_at_run_time_are_checked_and_refused_with_a_reason(tmp
     assert refused["sim lockstep"].startswith("lockstep_timeout_s: read at start-up only")
     assert refused["wms slot_s"].startswith("slot_s: read at start-up only")
     assert refused["wms magic"] == ("policy: 'magic': unknown (known: random, "
-                                    "random_never_idle, fcfs_fastest, nearest, longest_queue)")
+                                    "random_never_idle, fcfs_fastest, nearest, longest_queue, "
+                                    "rollout)")
     assert "only a switch between heuristics" in refused["wms ppo"]
     assert "parameter change refused: policy: 'magic'" in (tmp_path / "wms.log").read_text()
 

@@ -163,3 +163,35 @@ def test_an_update_takes_the_optimizer_steps_the_config_states():
     # the defaults' figures in the docstring: Table I with 8 environments, and the WMS node
     assert PPOConfig().optimizer_steps_per_update(8) == 412
     assert PPOConfig().optimizer_steps_per_update(1) == 52
+
+
+def test_num_minibatches_splits_each_epoch_into_that_many_steps():
+    # 16 steps x 5 environments = 80 samples in 3 minibatches: of 27, 27 and 26
+    cfg = PPOConfig(rollout_steps=16, num_minibatches=3, update_epochs=2, seed=0)
+    assert cfg.samples_per_minibatch(80) == 27 and cfg.minibatches_per_epoch(5) == 3
+    learner = WarehouseLearner.create(PAPER[0], 5, 0, cfg)
+    learner.rollout_and_update()
+    assert {int(s["step"]) for s in learner.agent.optimizer.state.values()} == {6}
+    # 0 keeps Table I's minibatches of minibatch_size samples
+    assert PPOConfig().samples_per_minibatch(80) == 20
+    with pytest.raises(ValueError, match="num_minibatches"):
+        PPOConfig(num_minibatches=-1)
+
+
+def test_the_profiles_are_table_i_and_the_fast_setting():
+    from wms_scheduler.trainer import PROFILES
+
+    assert PROFILES["paper"].ppo(seed=3) == PPOConfig(seed=3)   # Table I: the defaults
+    fast = PROFILES["fast"].ppo()
+    assert fast.num_minibatches == 16 and PROFILES["fast"].envs == 256
+    assert fast.samples_per_minibatch(fast.batch_size(256)) == 1024
+
+
+def test_each_warehouse_of_a_run_draws_from_its_own_streams():
+    from wms_scheduler.trainer import learners_for, train_seed
+
+    learners = learners_for(PAPER, 1, 3, SMALL)
+    assert [ln.agent.config.seed for ln in learners] == \
+        [train_seed(3, c.warehouse_id) for c in PAPER]
+    states = [ln.agent.sample_gen.get_state() for ln in learners]
+    assert not any(torch.equal(states[0], s) for s in states[1:])

@@ -45,10 +45,29 @@ def test_the_numbers_are_finite_and_plausible(quick):
         for policy in ("fl", "dl", "fcfs_fastest", "nearest"):
             assert math.isfinite(ev[policy][name]["mean"]) and ev[policy][name]["mean"] >= 0
         assert len(ev["fl"][name]["seeds"]) == results["plan"]["seeds"]
-        # curves: one value per episode window for every seed's band
+        for policy in ("fl", "fl_greedy", "dl", "dl_greedy", "fcfs_fastest", "nearest",
+                       "rollout"):
+            e = ev[policy][name]
+            # the time average counts the tasks that arrive during a slot too
+            assert e["time_avg_queue"]["mean"] >= e["mean"] - 1e-9
+            assert e["mean_wait_s"]["mean"] >= 0
+        # curves: every episode of the run, smoothed, with the episode each point ends at
         for mode in ("fl", "dl"):
             band = results["curves"][mode][name]["queue"]
-            assert len(band["mean"]) >= 1 and all(q >= 0 for q in band["mean"])
+            assert len(band["mean"]) == len(band["episode"]) >= 1
+            assert all(q >= 0 for q in band["mean"])
+            assert band["episode"][-1] <= results["training"]["main_episodes"]
+        assert results["training"]["main_episodes"] >= results["plan"]["episodes"]
+        # the paper's claims, paired over the seeds
+        p = results["paired"][name]
+        assert len(p["queue"]["fl"]) == len(p["queue"]["dl"]) == results["plan"]["seeds"]
+        seeds = results["plan"]["seeds"]
+        d = (sum(p["queue"]["fl"]) - sum(p["queue"]["dl"])) / seeds
+        assert p["queue"]["fl_minus_dl"]["mean"] == pytest.approx(d)
+        q = results["quality"][name]
+        assert q["best_heuristic"] in ("fcfs_fastest", "nearest")
+        best = q["best_heuristic_mean"]
+        assert q["fl"]["minus_best"]["mean"] == pytest.approx(ev["fl"][name]["mean"] - best)
         grid = results["grid"]
         for mode in ("fl", "dl"):
             z = grid[mode][name]
@@ -68,3 +87,15 @@ def test_the_numbers_are_finite_and_plausible(quick):
     assert 0 < o["optimal"] <= min(q for q in o["heuristics"].values() if q is not None)
     assert math.isfinite(o["ppo"]["mean"]) and o["ppo"]["mean"] > 0
     assert len(results["verdict"]) == len(names) + 2 + len(mixed["fleets"])
+
+
+def test_the_federated_model_is_exported_for_the_demo(quick):
+    from sim_warehouse.config import load_preset
+    from wms_scheduler.trainer import load_agent_for
+
+    out, results = quick
+    path = out / "model" / results["model"]["file"]
+    assert path.name == "paper.npz" and results["model"]["mode"] == "fl"
+    for cfg in load_preset("paper"):
+        agent, observation = load_agent_for(path, cfg)   # fits every warehouse of the preset
+        assert observation == "paper" and agent.config.network == "mlp"

@@ -14,7 +14,7 @@ import pytest
 
 from sim_warehouse import theory as T
 from sim_warehouse.config import ConfigError, Layout, RobotType, WarehouseConfig, load_preset
-from sim_warehouse.layout import STORAGE, mean_route_m, route_m
+from sim_warehouse.layout import RETRIEVAL, STORAGE, mean_route_m, route_m
 from wms_tools.cli import analyze as cmd_analyze
 
 PAPER = Layout()   # P=10, Q=20, R=S=2, a=2, l_s=2.4, w_s=1.2
@@ -301,6 +301,35 @@ def test_pooled_lower_bound():
     lam, mu, k = 3.3, 0.4, 10
     exact_l = T.erlang_c_lq(lam, mu, k) + lam / mu
     assert T.pooled_lower_bound(lam, [mu] * k, 1.0).L < exact_l
+
+
+# Slotting ----------------------------------------------------------------------------------
+def test_slotted_service_means_against_monte_carlo_and_limits():
+    # E[ceil(X / delta) delta] with X = route / v, the route drawn from the long-run model
+    # (start at a block w.p. p, then the task's kind w.p. p / 1 - p, items uniform)
+    cfg = load_preset("paper_heavy")[1]
+    rng = np.random.default_rng(5)
+    n = 200_000
+    kind = np.where(rng.random(n) < 0.5, STORAGE, RETRIEVAL)
+    at_block = rng.random(n) < 0.5
+    pi = np.where(at_block, rng.integers(1, PAPER.P + 1, n), 0)
+    pj = np.where(at_block, rng.integers(1, PAPER.Q + 1, n), 0)
+    length, _, _ = route_m(PAPER, kind, pi, pj, rng.integers(1, PAPER.P + 1, n),
+                           rng.integers(1, PAPER.Q + 1, n))
+    slotted = T.slotted_service_means_s(cfg)
+    for k in (0, 4, 9):                          # an AGV, an AMR, a cobot
+        draws = np.ceil(length / cfg.speeds_mps[k] / 5.0) * 5.0
+        assert slotted[k] == pytest.approx(draws.mean(), abs=4 * draws.std() / math.sqrt(n))
+    # rounding up adds about half a slot; it vanishes with the slot
+    plain = T.service_means_s(cfg)
+    assert np.all(np.abs(slotted - plain - 2.5) < 0.2)
+    assert T.slotted_service_means_s(cfg, 1e-3) == pytest.approx(plain, abs=1e-3)
+    assert T.slotted_rho(cfg) == pytest.approx(0.915, abs=1e-3)
+    assert T.slotted_rho(cfg, 1e-3) == pytest.approx(T.warehouse_analysis(cfg)["rho"], rel=1e-4)
+    # exponential service: ceil(X / delta) is geometric
+    expo = cfg.replace(service_model="exponential")
+    assert T.slotted_service_means_s(expo) == pytest.approx(
+        5.0 / (1 - np.exp(-5.0 / plain)), rel=1e-12)
 
 
 # One warehouse --------------------------------------------------------------------------

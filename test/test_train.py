@@ -61,3 +61,16 @@ def test_resume_from_an_empty_checkpoint_exits_2_with_one_line(tmp_path, capsys,
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and damaged in err and "empty file" in err, err
 
+
+
+def test_the_profile_sets_the_batch_and_flags_override_it():
+    from wms_scheduler.ppo import PPOConfig
+    from wms_scheduler.trainer import PROFILES
+
+    parse = cmd_train.parser().parse_args
+    assert cmd_train.ppo_config(parse(["--profile", "paper"])) == PPOConfig(seed=0)
+    fast = cmd_train.ppo_config(parse([]))    # the default profile
+    assert fast == PROFILES["fast"].ppo(seed=0)
+    mine = cmd_train.ppo_config(parse(["--num-minibatches", "4", "--learning-rate", "1e-3"]))
+    assert (mine.num_minibatches, mine.learning_rate, mine.rollout_steps) == \
+        (4, 1e-3, PROFILES["fast"].rollout_steps)

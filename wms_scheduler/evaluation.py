@@ -42,8 +42,9 @@ from sim_warehouse.theory import service_means_s
 from sim_warehouse.view import SlotView
 
 from .observation import observation_size
-from .policies import HEURISTICS, Policy, make_policy
+from .policies import HEURISTICS, REFERENCES, Policy, make_policy
 from .reward import RewardConfig
+from .rollout import reference_policy
 from .runner import run_policy
 from .trainer import EVAL_SEED_BASE, agent_policy, load_agent
 
@@ -52,6 +53,8 @@ _GROUPS_PER_SEED = 1000  # engines one evaluation may use before its seeds reach
 #: The statistics of every evaluation, each a per-episode value.
 METRICS = {
     "mean_queue": "tasks waiting right after each decision (eq 10's Q), slot mean",
+    "time_avg_queue": "time-average tasks waiting, arrivals within a slot included: what "
+                      "Little's law, eqs 1 and 7 and the CTMC describe",
     "mean_wait_s": "time from arrival to dispatch of the tasks dispatched [s]",
     "throughput_per_min": "tasks completed per minute",
     "arrival_rate_per_min": "tasks arrived per minute (measured)",
@@ -172,6 +175,7 @@ def evaluate(configs: Sequence[WarehouseConfig], policies: Policy | Sequence[Pol
         minutes = summary.slots * configs[members[0]].slot_s / 60
         per_row = {
             "mean_queue": summary.mean_queue,
+            "time_avg_queue": summary.time_avg_queue,
             "mean_wait_s": summary.mean_wait_s,
             "throughput_per_min": summary.throughput_per_min,
             "arrival_rate_per_min": summary.arrived / minutes,
@@ -203,6 +207,8 @@ def resolve_policies(spec: str, configs: Sequence[WarehouseConfig], seed: int = 
 
     * a heuristic of :data:`~wms_scheduler.policies.HEURISTICS` (random ones seeded from
       `seed`, above the training seeds);
+    * a reference of :data:`~wms_scheduler.policies.REFERENCES` (``rollout``), one policy
+      per configuration, seeded from `seed`;
     * a checkpoint file (``checkpoint.pt`` of ``./wms train``): its agent, acting
       deterministically (each robot's most probable action) or, with `sample`, drawing
       from the policy (the stochastic policy PPO trains), for every configuration;
@@ -219,6 +225,10 @@ def resolve_policies(spec: str, configs: Sequence[WarehouseConfig], seed: int = 
                 per_layout[c.layout] = make_policy(spec, c.layout, evaluation_seed(seed))
         source = PolicySource("heuristic", spec, None)
         return [per_layout[c.layout] for c in configs], [source] * len(configs)
+    if spec in REFERENCES:    # rollout simulates its warehouse: one policy per configuration
+        refs: list[Policy] = [reference_policy(spec, c, evaluation_seed(seed) + i)
+                              for i, c in enumerate(configs)]
+        return refs, [PolicySource("reference", spec, None)] * len(configs)
     path = Path(spec)
     if path.is_dir():
         files = [path / c.name / "checkpoint.pt" for c in configs]

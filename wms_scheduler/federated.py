@@ -36,7 +36,7 @@ from sim_warehouse.kinds import N_ACTIONS
 from .agent_weights import agent_architecture, agent_update, agent_weights, load_weights
 from .observation import observation_size
 from .ppo import PPO, PPOConfig
-from .trainer import WarehouseLearner
+from .trainer import OnlineLearner, WarehouseLearner, load_agent
 
 
 def initial_weights(template: PPO, init_seed: int) -> dict[str, np.ndarray]:
@@ -47,15 +47,18 @@ def initial_weights(template: PPO, init_seed: int) -> dict[str, np.ndarray]:
 
 
 INITIAL_MODEL_PARAMS = {"n_robots": 10, "observation": "paper", "network": "mlp",
-                        "init_seed": 0}
-"""the fed_server node's parameters of the initial model, with their defaults"""
+                        "init_seed": 0, "initial_model": ""}
+"""the fed_server node's parameters of the initial model, with their defaults
+(initial_model "": a fresh agent seeded with init_seed)"""
 
 
 def server_initial_model(params: Mapping) -> tuple[Architecture, dict[str, np.ndarray]]:
     """The fed_server node's version 0 from its flat parameters (INITIAL_MODEL_PARAMS):
-    the architecture and :func:`initial_weights` of the agent a WMS of ``n_robots`` robots
-    builds for ``observation`` and ``network`` (the other PPOConfig fields at their
-    defaults). ConfigError naming a bad value."""
+    the architecture of the agent a WMS of ``n_robots`` robots builds for ``observation``
+    and ``network`` (the other PPOConfig fields at their defaults), and its
+    :func:`initial_weights`, or with ``initial_model`` set the policy and value weights of
+    that checkpoint (a trained model to federate on from), which must fit the agent.
+    ConfigError naming a bad value."""
     p = {k: typed_param(params, k, d) for k, d in INITIAL_MODEL_PARAMS.items()}
     for key, low in (("n_robots", 1), ("init_seed", 0)):
         if p[key] < low:
@@ -66,7 +69,58 @@ def server_initial_model(params: Mapping) -> tuple[Architecture, dict[str, np.nd
     except ValueError as e:
         raise ConfigError(str(e)) from None
     template = PPO(obs_dim, [N_ACTIONS] * p["n_robots"], config)
+    if p["initial_model"]:
+        model = load_initial_model(p["initial_model"], template, p["observation"])
+        return agent_architecture(template), agent_weights(model)
     return agent_architecture(template), initial_weights(template, p["init_seed"])
+
+
+def load_initial_model(path: str | Path, agent: PPO, observation: str) -> PPO:
+    """The agent of checkpoint ``path`` (the safe loader: nothing unpickled), checked to
+    fit ``agent``, which reads ``observation``: ConfigError of one line naming the file
+    and what differs (network, observation, fleet size, hidden layers), so a model of
+    another preset is refused before any node starts."""
+    where = f"initial_model: {str(path)!r}"
+    try:
+        model, state = load_agent(path)
+    except ValueError as e:
+        raise ConfigError(f"initial_model: {e}") from None
+    if agent_architecture(model) == agent_architecture(agent):
+        return model
+    theirs, ours = model.config, agent.config
+    differ = [f"{what} {a}, not {b}" for what, a, b in (
+        ("network", theirs.network, ours.network),
+        ("observation", state.get("observation", "paper"), observation),
+        ("robots", len(model.nvec), len(agent.nvec)),   # per_robot: any fleet fits
+        ("hidden layers", list(theirs.hidden), list(ours.hidden)))
+        if a != b and not (what == "robots" and ours.network == "per_robot")]
+    raise ConfigError(f"{where}: does not fit the agent: "
+                      f"{'; '.join(differ) or f'architecture {model.architecture_id}'} "
+                      f"(the agent: {agent.architecture_id})")
+
+
+def start_from(agent: PPO, model: PPO) -> None:
+    """A new agent starts from a trained model: its policy and value weights and the
+    observation and return statistics they were trained with (without these the weights
+    would see inputs of another scale). Its optimizer, seed and counters stay new."""
+    load_weights(agent, agent_weights(model))
+    agent.obs_rms.load_state_dict(model.obs_rms.state_dict())
+    agent.return_rms.load_state_dict(model.return_rms.state_dict())
+
+
+def start_learner_from(path: str, learner: OnlineLearner | None, resumed: bool) -> bool:
+    """The WMS node's ``initial_model``: its new learning agent starts from the model
+    (whose weights the server's version 0 then holds too). True when it did; a resumed
+    agent keeps its checkpoint. ConfigError when the WMS does not learn or the model does
+    not fit."""
+    if not path:
+        return False
+    if learner is None:
+        raise ConfigError(f"initial_model: {path!r}: needs policy:=ppo mode:=learn "
+                          "(mode:=act acts from `checkpoint`)")
+    if not resumed:
+        start_from(learner.agent, load_initial_model(path, learner.agent, learner.observation))
+    return not resumed
 
 
 class FederatedTrainer:

@@ -20,6 +20,8 @@ log-probs and entropy sum over the robots that can act.
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 import torch
 from torch import nn
@@ -165,12 +167,17 @@ class _PooledRobots(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         g = obs[:, :self.n_global]
         robots = obs[:, self.n_global:].reshape(len(obs), -1, self.n_robot)
-        k = robots.shape[1]
-        e = torch.tanh(self.embed(torch.cat([g.unsqueeze(1).expand(-1, k, -1), robots], -1)))
+        # a layer on [x, y_k] is W_x x + W_y y_k: x's part once per sample, not per robot
+        # (the same weights and outputs as concatenating; K times less of the arithmetic)
+        w, ng = self.embed.weight, self.n_global
+        per_sample = nn.functional.linear(g, w[:, :ng], self.embed.bias).unsqueeze(1)
+        e = torch.tanh(nn.functional.linear(robots, w[:, ng:]) + per_sample)
         mean, top = e.mean(1), e.amax(1)
         if self.per_robot_out:
-            fleet = torch.cat([mean, top], -1).unsqueeze(1).expand(-1, k, -1)
-            return self.head(torch.cat([e, fleet], -1))
+            first, h = cast(nn.Linear, self.head[0]), e.shape[-1]
+            fleet = nn.functional.linear(torch.cat([mean, top], -1), first.weight[:, h:],
+                                         first.bias).unsqueeze(1)
+            return self.head[1:](nn.functional.linear(e, first.weight[:, :h]) + fleet)
         return self.head(torch.cat([g, mean, top], -1))
 
 

@@ -8,7 +8,9 @@ parameter, publishes `assignments` (AssignmentArray) for the same slot and `queu
 `checkpoint` can be set at run time; a bad one is refused and the old policy stays);
 `mode:=learn` trains online from the report stream, saving `checkpoint` every
 `checkpoint_every` updates, and resumes from it after a restart. `ppo.*` parameters are
-the PPOConfig of a new agent; `policy_seed` seeds it.
+the PPOConfig of a new agent; `policy_seed` seeds it; `initial_model` (a checkpoint) gives
+it a trained model's weights and observation statistics to learn on from (with
+`fed.enabled` the fed_server's `initial_model` must be the same file).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from ros_adapters.node_main import run_node
 from ros_adapters.once_logger import OnceLogger
 from ros_adapters.params import declare, validate_on_set, warehouse_config
 from sim_warehouse.config import ConfigError
+from wms_scheduler.federated import start_learner_from
 from wms_scheduler.node_federation import FED_DEFAULTS, FedLink
 from wms_scheduler.policy_factory import (
     POLICY_PARAMS,
@@ -39,7 +42,7 @@ from wms_scheduler.trainer import save_checkpoint
 
 NODE_DEFAULTS = {**POLICY_PARAMS, "reward.kind": "paper", "reward.k1": 1.0, "reward.k2": 1.0,
                  "checkpoint_every": 1, "wait_for_recorder": False, "startup_timeout_s": 60.0,
-                 **FED_DEFAULTS}
+                 "initial_model": "", **FED_DEFAULTS}
 
 
 class WmsScheduler(Node):
@@ -57,6 +60,8 @@ class WmsScheduler(Node):
         if wms.resumed:
             self.get_logger().info(f"resuming from {p['checkpoint']} after "
                                    f"{self.saved_updates} updates")
+        if start_learner_from(p["initial_model"], self.learner, wms.resumed):
+            self.get_logger().info(f"starting from the model {p['initial_model']}")
         self.fed = (FedLink(self, self.learner.agent, self.cfg.warehouse_id, p)
                     if p["fed.enabled"] else None)
         on_reward = self.learner.reward if self.learner else None

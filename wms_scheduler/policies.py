@@ -11,6 +11,12 @@ The same functions run in the WMS node and in the in-process runner.
   longest_queue      each free robot takes from the longer queue
 All but `random` never leave a robot idle while a task waits.
 
+REFERENCES are non-learning policies that need the whole configuration, not only the
+layout, and are too slow for every use of a heuristic (the exact optimum's policy
+evaluation, the invariant tests): `rollout` (wms_scheduler/rollout.py) plans each decision
+by simulating the heuristics forward. evaluate, reproduce and the WMS node take them by
+name beside HEURISTICS.
+
 fcfs_fastest gives the oldest tasks to the fastest robots by kind; within one kind the
 queue hands tasks out in fleet order, so the presets list fleets fastest first.
 """
@@ -71,29 +77,29 @@ def fcfs_fastest(view: SlotView, mask: np.ndarray) -> np.ndarray:
 
 
 def nearest(layout: Layout) -> Policy:
+    kinds = np.array([STORAGE, RETRIEVAL])
+
     def act(view: SlotView, mask: np.ndarray) -> np.ndarray:
         n, k = view.n, view.n_robots
-        rows = np.arange(n)
+        robots = view.robots
+        rows = np.arange(n)[:, None]
+        queues = np.arange(2)[None, :]
         taken = np.zeros((n, 2), np.int64)  # head tasks already given this slot, per kind
         actions = np.zeros((n, k), np.int8)
-        robots = view.robots
         for robot in range(k):
-            best_len = np.full(n, np.inf)
-            best_kind = np.full(n, IDLE, np.int8)
-            for q, kind in enumerate((STORAGE, RETRIEVAL)):
-                idx = np.minimum(taken[:, q], k - 1)
-                valid = (view.head_valid[rows, q, idx] & (taken[:, q] < k)
-                         & robots.free[:, robot])
-                length, _, _ = travel.route_m(layout, kind, robots.row[:, robot],
-                                              robots.col[:, robot],
-                                              view.head_row[rows, q, idx],
-                                              view.head_col[rows, q, idx])
-                better = valid & (length < best_len)
-                best_len = np.where(better, length, best_len)
-                best_kind = np.where(better, kind, best_kind)
-            actions[:, robot] = best_kind
-            taken[:, 0] += best_kind == STORAGE
-            taken[:, 1] += best_kind == RETRIEVAL
+            # the next untaken head of both queues, one route call for both (N, 2)
+            idx = np.minimum(taken, k - 1)
+            length, _, _ = travel.route_m(layout, kinds, robots.row[:, robot : robot + 1],
+                                          robots.col[:, robot : robot + 1],
+                                          view.head_row[rows, queues, idx],
+                                          view.head_col[rows, queues, idx])
+            valid = (view.head_valid[rows, queues, idx] & (taken < k)
+                     & robots.free[:, robot : robot + 1])
+            length = np.where(valid, length, np.inf)
+            q = length.argmin(1)                # storage on a tie
+            takes = valid.any(1)
+            actions[:, robot] = np.where(takes, STORAGE + q, IDLE)
+            taken[rows[:, 0], q] += takes
         return actions
 
     return act
@@ -116,6 +122,7 @@ def longest_queue(view: SlotView, mask: np.ndarray) -> np.ndarray:
 
 
 HEURISTICS = ("random", "random_never_idle", "fcfs_fastest", "nearest", "longest_queue")
+REFERENCES = ("rollout",)
 
 
 def make_policy(name: str, layout: Layout, seed: int = 0) -> Policy:

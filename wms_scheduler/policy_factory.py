@@ -1,9 +1,9 @@
 """The WMS's policy from its node parameters, at start-up and at run time. Pure: no rclpy.
 
-At start-up (make_wms_policy): a heuristic by name, or `policy:=ppo`, a PPO agent that
-acts from `checkpoint` (mode act), learns online (mode learn, a new agent of the `ppo.*`
-PPOConfig seeded by `policy_seed`), or resumes learning from `checkpoint` when that file
-exists. At run time (runtime_policy): a switch to another heuristic while a heuristic
+At start-up (make_wms_policy): a heuristic or `rollout` by name, or `policy:=ppo`, a PPO
+agent that acts from `checkpoint` (mode act), learns online (mode learn, a new agent of the
+`ppo.*` PPOConfig seeded by `policy_seed`), or resumes learning from `checkpoint` when that
+file exists. At run time (runtime_policy): a switch to another heuristic while a heuristic
 runs, or to another checkpoint while PPO acts. A bad value is a ConfigError of one line
 naming it: the node exits 2 with it at start-up and refuses the change with it at run time.
 """
@@ -20,8 +20,9 @@ from sim_warehouse.config import ConfigError, WarehouseConfig
 from sim_warehouse.kinds import N_ACTIONS
 
 from .observation import observation_size
-from .policies import HEURISTICS, Policy, make_policy
+from .policies import HEURISTICS, REFERENCES, Policy, make_policy
 from .ppo import PPO, PPOConfig
+from .rollout import reference_policy
 from .trainer import OnlineLearner, agent_policy, load_agent_for
 
 MODES = ("act", "learn")
@@ -53,6 +54,17 @@ def policy_seed(p: dict, cfg: WarehouseConfig) -> int:
     return p["policy_seed"] if p["policy_seed"] >= 0 else cfg.seed
 
 
+def named_policy(name: str, cfg: WarehouseConfig, seed: int) -> Policy:
+    """A heuristic or a reference (rollout, which needs the whole configuration) by name;
+    ValueError naming all of them otherwise."""
+    if name in REFERENCES:
+        return reference_policy(name, cfg, seed)
+    if name not in HEURISTICS:
+        raise ValueError(f"policy: {name!r}: unknown (known: "
+                         f"{', '.join(HEURISTICS + REFERENCES)})")
+    return make_policy(name, cfg.layout, seed)
+
+
 def make_wms_policy(p: dict, cfg: WarehouseConfig, *, federated: bool = False,
                     on_update: Callable[[dict], None] | None = None) -> WmsPolicy:
     """The start-up policy from the parameters p (POLICY_PARAMS' names); `federated`: the
@@ -62,8 +74,7 @@ def make_wms_policy(p: dict, cfg: WarehouseConfig, *, federated: bool = False,
         if federated:
             raise ConfigError(f"fed.enabled: true needs policy:=ppo, not {p['policy']!r}")
         try:
-            return WmsPolicy(make_policy(p["policy"], cfg.layout, policy_seed(p, cfg)), None,
-                             False)
+            return WmsPolicy(named_policy(p["policy"], cfg, policy_seed(p, cfg)), None, False)
         except ValueError as e:
             raise ConfigError(f"{e} or 'ppo'") from None
     if p["mode"] not in MODES:
@@ -105,9 +116,10 @@ def runtime_policy(changes: dict, p: dict, cfg: WarehouseConfig) -> Policy | Non
         if name == "policy":
             if ppo or value == "ppo":
                 raise ConfigError(f"policy: {value!r}: only a switch between heuristics "
-                                  f"({', '.join(HEURISTICS)}) is possible at run time")
+                                  f"({', '.join(HEURISTICS + REFERENCES)}) is possible at "
+                                  "run time")
             try:
-                policy = make_policy(value, cfg.layout, policy_seed(p, cfg))
+                policy = named_policy(value, cfg, policy_seed(p, cfg))
             except ValueError as e:
                 raise ConfigError(str(e)) from None
         elif name == "checkpoint":

@@ -47,7 +47,11 @@ class PPOConfig:
     learning_rate: float = 1e-4
     """Adam step size (Table I)"""
     minibatch_size: int = 20
-    """samples per gradient step (Table I, "batch size")"""
+    """samples per gradient step (Table I, "batch size"); used when num_minibatches is 0"""
+    num_minibatches: int = 0
+    """0: minibatches of minibatch_size (the paper's setting). n > 0: each epoch splits the
+    rollout into n minibatches, as CleanRL and stable-baselines3 size them: the update is
+    then bound by arithmetic, not by the per-step overhead of 20-sample steps"""
     gamma: float = 0.995
     """discount factor (Table I)"""
     clip_coef: float = 0.1
@@ -96,6 +100,7 @@ class PPOConfig:
                              f"{', '.join(NETWORKS)}")
         checks = {"learning_rate": self.learning_rate > 0,
                   "minibatch_size": self.minibatch_size >= 1,
+                  "num_minibatches": self.num_minibatches >= 0,
                   "gamma": 0 < self.gamma <= 1, "clip_coef": self.clip_coef > 0,
                   "rollout_steps": self.rollout_steps >= 1,
                   "update_epochs": self.update_epochs >= 1,
@@ -110,10 +115,16 @@ class PPOConfig:
         """Samples per update: rollout_steps * N."""
         return self.rollout_steps * n_envs
 
+    def samples_per_minibatch(self, batch: int) -> int:
+        """Samples per gradient step for a rollout of `batch` samples."""
+        n = self.num_minibatches
+        return self.minibatch_size if n == 0 else max(1, -(-batch // n))
+
     def minibatches_per_epoch(self, n_envs: int) -> int:
         """Gradient steps per pass over a rollout; the last minibatch holds the remainder
         (a minibatch of 1 sample skips advantage normalisation)."""
-        return -(-self.batch_size(n_envs) // self.minibatch_size)
+        batch = self.batch_size(n_envs)
+        return -(-batch // self.samples_per_minibatch(batch))
 
     def optimizer_steps_per_update(self, n_envs: int) -> int:
         """Adam steps per update. The defaults with 8 environments: 2048 samples, 103
@@ -295,10 +306,11 @@ class PPO:
         stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0,
                  "clip_frac": 0.0}
         n_mb = 0
+        mb_size = c.samples_per_minibatch(size)
         for _ in range(c.update_epochs):
             order = self.shuffle_rng.permutation(size)
-            for start in range(0, size, c.minibatch_size):
-                mb = torch.as_tensor(order[start:start + c.minibatch_size])
+            for start in range(0, size, mb_size):
+                mb = torch.as_tensor(order[start:start + mb_size])
                 new_logp, entropy, new_value = self.net.evaluate(b_obs[mb], b_mask[mb],
                                                                  b_action[mb])
                 log_ratio = new_logp - b_logp[mb]

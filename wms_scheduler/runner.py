@@ -11,7 +11,7 @@ from typing import NamedTuple
 import numpy as np
 
 from sim_warehouse.config import WarehouseConfig
-from sim_warehouse.engine import BatchEngine
+from sim_warehouse.engine import BatchEngine, StepResult
 from sim_warehouse.kinds import IDLE
 from sim_warehouse.view import action_mask
 
@@ -35,12 +35,27 @@ class RunSummary(NamedTuple):
 
     slots: int
     mean_queue: np.ndarray        # mean tasks waiting after each decision
+    time_avg_queue: np.ndarray    # time-average tasks waiting (slot_waiting_time_average)
     mean_wait_s: np.ndarray       # mean time from arrival to dispatch of dispatched tasks
     throughput_per_min: np.ndarray
     utilization: np.ndarray       # fraction of robot-slots busy
     mean_reward: np.ndarray
     arrived: np.ndarray
     completed: np.ndarray
+
+
+def slot_waiting_time_average(step: StepResult, start_s: float, slot_s: float) -> np.ndarray:
+    """(N,) time-average number of tasks waiting over the slot [start_s, start_s + slot_s)
+    that `step` advanced: what Little's law, eqs 1 and 7 and the CTMC describe.
+
+    The queue after the decision waits the whole slot; a task that arrives during it waits
+    from its arrival to the slot's end (the next decision), so the after-decision count
+    misses about lambda slot_s / 2 tasks.
+    """
+    ev = step.events
+    late = np.bincount(ev.arrival_env, weights=start_s + slot_s - ev.arrival_s,
+                       minlength=step.queue_after.shape[0])
+    return step.queue_after.sum(1) + late / slot_s
 
 
 def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed: int,
@@ -52,6 +67,7 @@ def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed:
     n = engine.n
     records: list[SlotRecord] = []
     q_sum = np.zeros(n)
+    q_time_sum = np.zeros(n)
     reward_sum = np.zeros(n)
     busy_sum = np.zeros(n)
     wait_sum = np.zeros(n)
@@ -68,6 +84,7 @@ def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed:
                                       step.arrivals, busy, rewards))
         if t >= warmup:
             q_sum += step.queue_after.sum(1)
+            q_time_sum += slot_waiting_time_average(step, view.now_s, engine.slot_s)
             reward_sum += rewards
             busy_sum += busy
             go = step.dispatch.kind != IDLE
@@ -81,6 +98,7 @@ def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed:
     summary = RunSummary(
         slots=counted,
         mean_queue=q_sum / counted,
+        time_avg_queue=q_time_sum / counted,
         mean_wait_s=wait_sum / np.maximum(waits, 1),
         throughput_per_min=done / minutes,
         utilization=busy_sum / (counted * engine.k),

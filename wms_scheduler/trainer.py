@@ -16,7 +16,7 @@ of its environments and episode log ("env" ...).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +44,30 @@ def train_seed(seed: int, warehouse_id: int) -> int:
         raise ValueError(f"seed: {seed}: training seeds run from 0 to {MAX_TRAIN_SEED}, "
                          "so they never meet the evaluation seeds")
     return seed * 1000 + warehouse_id
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How a warehouse's learner is sized: parallel copies of the warehouse, and the PPO
+    batch they fill (the rest of PPOConfig is the same for every profile)."""
+
+    envs: int
+    rollout_steps: int
+    num_minibatches: int
+    learning_rate: float
+
+    def ppo(self, **overrides) -> PPOConfig:
+        return PPOConfig(**{"rollout_steps": self.rollout_steps,
+                            "num_minibatches": self.num_minibatches,
+                            "learning_rate": self.learning_rate, **overrides})
+
+
+#: "paper": Table I's minibatches of 20 samples at lr 1e-4, bound by per-step overhead
+#: (about 1,000 env-steps/s); "fast": many copies of the warehouse and an update of 16
+#: minibatches per epoch (about 1,000 samples each), bound by arithmetic.
+#: `./wms bench --only ppo` measures both and compares what they learn.
+PROFILES = {"paper": Profile(envs=8, rollout_steps=256, num_minibatches=0, learning_rate=1e-4),
+            "fast": Profile(envs=256, rollout_steps=64, num_minibatches=16, learning_rate=3e-4)}
 
 
 @dataclass
@@ -135,6 +159,17 @@ class WarehouseLearner:
         except _DAMAGED as e:
             raise _damaged(path, "training state", e) from None
         return learner
+
+
+def learners_for(configs: list[WarehouseConfig], envs: int, seed: int, ppo: PPOConfig,
+                 observation: str = "paper", reward_cfg: RewardConfig | None = None
+                 ) -> list[WarehouseLearner]:
+    """One learner per warehouse of a run: each agent seeded with its warehouse's
+    train_seed, so the warehouses draw their own actions and minibatch orders (one seed
+    for all made the three agents' random streams identical)."""
+    return [WarehouseLearner.create(c, envs, seed,
+                                    replace(ppo, seed=train_seed(seed, c.warehouse_id)),
+                                    observation, reward_cfg) for c in configs]
 
 
 def save_checkpoint(path: Path, state: dict) -> None:

@@ -8,6 +8,9 @@ deterministically on the same held-out seeds. The trainers:
 ``ours_batched``  ``WarehouseLearner.create`` + ``rollout_and_update``: our PPO on
                   ``WarehouseVecEnv`` (N copies stepped together by one numpy engine): the
                   way ``./wms train`` runs.
+``ours_fast``     the same, with the "fast" profile's update (16 minibatches per epoch,
+                  its learning rate; wms_scheduler.trainer.PROFILES) on the same copies
+                  and rollouts: whether the fast setting learns as Table I's does.
 ``ours_gym``      our PPO on N ``WarehouseEnv`` Gymnasium environments stepped one after
                   another by ``GymVecEnv``: the same environment as the SB3 runs, so the
                   gap between the two "ours" rows is what the batched engine buys.
@@ -63,7 +66,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-TRAINERS = ("ours_batched", "ours_gym", "sb3_maskable", "sb3_ppo")
+TRAINERS = ("ours_batched", "ours_fast", "ours_gym", "sb3_maskable", "sb3_ppo")
 LIKE_FOR_LIKE = "sb3_maskable"
 TARGET_SPEEDUP = 3.0
 
@@ -85,25 +88,33 @@ class RunSpec:
     eval_slots: int = 720
     threads: int = 1
     """torch threads: the networks are small, and the machine's cores are shared"""
+    profile: str = "paper"
+    """wms_scheduler.trainer.PROFILES: the PPO batch (minibatches, learning rate)"""
+    rollout_steps: int | None = None
+    """None: the profile's"""
 
     def steps(self, rollout_steps: int) -> int:
         return self.updates * rollout_steps * self.envs
 
 
 # Hyperparameters ---------------------------------------------------------------------
-def ppo_config(seed: int):
-    from wms_scheduler.ppo import PPOConfig
+def ppo_config(spec: RunSpec):
+    """The spec's profile (Table I for "paper"), with its rollout length if it sets one."""
+    from wms_scheduler.trainer import PROFILES
 
-    return PPOConfig(seed=seed)  # Table I: the defaults
+    extra = {} if spec.rollout_steps is None else {"rollout_steps": spec.rollout_steps}
+    return PROFILES[spec.profile].ppo(seed=spec.seed, **extra)
 
 
-def sb3_kwargs(c) -> dict:
-    """SB3 (Maskable)PPO arguments with the same objective as our PPOConfig c."""
+def sb3_kwargs(c, envs: int = 1) -> dict:
+    """SB3 (Maskable)PPO arguments with the same objective as our PPOConfig c on `envs`
+    parallel environments (the minibatch size can depend on the batch)."""
     from torch import nn
 
     return {
         "learning_rate": c.learning_rate, "n_steps": c.rollout_steps,
-        "batch_size": c.minibatch_size, "n_epochs": c.update_epochs, "gamma": c.gamma,
+        "batch_size": c.samples_per_minibatch(c.batch_size(envs)),
+        "n_epochs": c.update_epochs, "gamma": c.gamma,
         "gae_lambda": c.gae_lambda, "clip_range": c.clip_coef,
         "clip_range_vf": c.clip_coef if c.clip_vloss else None,
         "normalize_advantage": c.norm_adv, "ent_coef": c.ent_coef,
@@ -182,7 +193,7 @@ def _train_ours(spec: RunSpec, cfg, gym_env: bool):
     from wms_scheduler.ppo import PPO
     from wms_scheduler.trainer import WarehouseLearner, agent_policy, train_seed
 
-    c = ppo_config(spec.seed)
+    c = ppo_config(spec)
     split = {"env_s": 0.0, "update_s": 0.0}
     if gym_env:
         env = GymVecEnv([WarehouseEnv(cfg) for _ in range(spec.envs)],
@@ -262,8 +273,8 @@ def _train_sb3(spec: RunSpec, cfg, masked: bool):
     from wms_scheduler.observation import encode
     from wms_scheduler.trainer import train_seed
 
-    c = ppo_config(spec.seed)
-    kwargs = sb3_kwargs(c)
+    c = ppo_config(spec)
+    kwargs = sb3_kwargs(c, spec.envs)
     kwargs["seed"] = train_seed(spec.seed, cfg.warehouse_id)  # DummyVecEnv: copy i, seed + i
     split = _Split()
     venv = DummyVecEnv([lambda: WarehouseEnv(cfg) for _ in range(spec.envs)])
@@ -302,7 +313,7 @@ def run_child(spec: RunSpec) -> dict:
 
     torch.set_num_threads(spec.threads)
     cfg = load_preset(spec.preset)[spec.warehouse]
-    if spec.trainer in ("ours_batched", "ours_gym"):
+    if spec.trainer in ("ours_batched", "ours_fast", "ours_gym"):
         t = _train_ours(spec, cfg, spec.trainer == "ours_gym")
     elif spec.trainer in ("sb3_maskable", "sb3_ppo"):
         t = _train_sb3(spec, cfg, spec.trainer == "sb3_maskable")
@@ -325,16 +336,22 @@ def run_child(spec: RunSpec) -> dict:
 
 # Parent: every trainer in its own process ----------------------------------------------
 def run_trainer(spec: RunSpec, timeout_s: float = 1800) -> dict:
-    """run_child(spec) in a fresh Python process; its JSON is the last line it prints."""
+    """run_child(spec) in a fresh Python process."""
+    return run_in_process("wms_tools.bench.ppo", asdict(spec), spec.threads, timeout_s)
+
+
+def run_in_process(module: str, spec: dict, threads: int, timeout_s: float = 1800) -> dict:
+    """`python -m module json(spec)` in a fresh process (so one run's memory and warm
+    caches do not count for the next); its JSON is the last line it prints."""
     from wms_tools.launch import workspace
 
-    cmd = [sys.executable, "-m", "wms_tools.bench.ppo", json.dumps(asdict(spec))]
+    cmd = [sys.executable, "-m", module, json.dumps(spec)]
     env = workspace.runtime_env(os.environ)
-    env["OMP_NUM_THREADS"] = str(spec.threads)  # before torch starts its pools
+    env["OMP_NUM_THREADS"] = str(threads)  # before torch starts its pools
     run = subprocess.run(cmd, cwd=workspace.ROOT, env=env, capture_output=True, text=True,
                          timeout=timeout_s)
     if run.returncode != 0:
-        raise RuntimeError(f"ppo bench, {spec.trainer}: exit {run.returncode}: "
+        raise RuntimeError(f"ppo bench, {module} {spec}: exit {run.returncode}: "
                            f"{run.stderr[-2000:]}")
     return json.loads(run.stdout.strip().splitlines()[-1])
 
@@ -378,13 +395,17 @@ def compare(base: RunSpec, trainers: tuple[str, ...] = TRAINERS, log=None) -> di
     """Every trainer on the same spec, one after another; speeds, memory, queues, verdict."""
     from sim_warehouse.config import load_preset
 
-    c = ppo_config(base.seed)
+    c = ppo_config(base)
     cfg = load_preset(base.preset)[base.warehouse]
     runs, queues = {}, {}
     for name in trainers:
         if log:
             log(f"ppo: {name}, {base.steps(c.rollout_steps)} env steps")
-        r = run_trainer(RunSpec(**{**asdict(base), "trainer": name}))
+        spec = RunSpec(**{**asdict(base), "trainer": name})
+        if name == "ours_fast":   # the same copies and rollout, the fast profile's update
+            spec = RunSpec(**{**asdict(spec), "profile": "fast",
+                              "rollout_steps": c.rollout_steps})
+        r = run_trainer(spec)
         queues[name] = np.asarray(r["eval_mean_queue"])
         r["eval_mean_queue"] = _ci(queues[name])
         runs[name] = r
@@ -403,7 +424,7 @@ def compare(base: RunSpec, trainers: tuple[str, ...] = TRAINERS, log=None) -> di
                    "ppo": asdict(c) | {"hidden": list(c.hidden)},
                    "sb3_kwargs": {k: (v if k != "policy_kwargs" else
                                       {**v, "activation_fn": v["activation_fn"].__name__})
-                                  for k, v in sb3_kwargs(c).items()},
+                                  for k, v in sb3_kwargs(c, base.envs).items()},
                    "differences": _differences(c)},
         "notes": {
             "env_steps_per_s": "env steps (all parallel copies) / wall time of training "

@@ -38,8 +38,10 @@ _QUEUE_KEYS = """\
                               the same with scv = 1: proven bounds for exponential service"""
 
 EPILOG = f"""\
-Queue values are mean numbers of waiting tasks (not in service); rates are per second
-unless a key says per_min. Where rho >= 1 a queue is infinite: JSON null.
+Queue values are time-average numbers of waiting tasks (not in service) of continuous-time
+models: compare them with `./wms evaluate`'s time_avg_queue, not with its mean_queue (the
+count right after each decision, which misses the tasks that arrive during a slot). Rates
+are per second unless a key says per_min. Where rho >= 1 a queue is infinite: JSON null.
 
 JSON (--json): one object {{"preset": NAME_OR_PATH, "rates_override": [LI, LO] or null,
 "warehouses": [...]}}, one entry per warehouse with the keys
@@ -58,6 +60,14 @@ JSON (--json): one object {{"preset": NAME_OR_PATH, "rates_override": [LI, LO] o
                               ((eq 3 + eq 5)/v) and eq 6 with the exact block-to-block mean;
                               scv = route-model Var(X)/E[X]^2
     mu_k_per_s                route-model mu_k of every robot, fleet order
+    slot_s                    the decision slot [s]
+    slotted_mean_service_s    (in robot_types) E[ceil(X / slot_s) slot_s] [s] under the preset's
+                              service model: the engine frees a robot only at a decision, so
+                              a task holds it for whole slots
+    mu_slotted_per_min, rho_slotted
+                              sum_k 1 / slotted_mean_service_s and lambda over it: the load
+                              with the slot, what the engine runs at (the queue formulas
+                              below are continuous-time and use rho)
     scv                       the fleet's route-model SCV (robots' SCVs weighted by mu_k)
     route_scv                 SCV of the route length (= scv when pick/place times are 0)
     layout                    {{eq3_station_to_block_m (closed form), eq3_enumerated_m (mean of
@@ -149,6 +159,9 @@ def _rows(w: dict) -> list[tuple[str, str | None]]:
     for t in w["robot_types"]:
         ms = t["mean_service_s"]
         rows.append((f"E[X] {t['type']}", " / ".join(_fmt(ms[m]) for m in SERVICE_MEAN_MODELS)))
+    for t in w["robot_types"]:
+        rows.append((f"E[X] {t['type']}, rounded up to whole slots",
+                     _fmt(t["slotted_mean_service_s"])))
     rows.append(("Service rates [/min]: route / eq 6 / eq 6 exact", None))
     for t in w["robot_types"]:
         rows.append((f"mu_k {t['type']}",
@@ -159,7 +172,9 @@ def _rows(w: dict) -> list[tuple[str, str | None]]:
     rows.append(("rho = lambda / mu",
                  " / ".join(_fmt(w[m]["rho"], 3) if m != "route" else _fmt(w["rho"], 3)
                             for m in SERVICE_MEAN_MODELS)))
-    rows.append(("Mean waiting queue, route-model mu_k [tasks]", None))
+    rows.append((f"rho with the {_fmt(w['slot_s'], 3)} s slot (whole slots per task)",
+                 _fmt(w["rho_slotted"], 3)))
+    rows.append(("Time-average waiting queue, route mu_k [tasks]", None))
     scv = _fmt(w["scv"], 2)
     rows += [
         ("p0 (eq 8, fastest first)", _fmt(w["p0_eq8"])),
@@ -171,7 +186,7 @@ def _rows(w: dict) -> list[tuple[str, str | None]]:
         (f"eq 1 Lee-Longton approx (SCV={scv})", _fmt(w["eq1_lq"])),
         (f"pooled single-server lower bound, L (SCV={scv})", _fmt(w["pooled_L"])),
         ("pooled single-server lower bound, Lq", _fmt(w["pooled_lq_lower"])),
-        ("Mean waiting queue, eq 6 mu_k [tasks]", None),
+        ("Time-average waiting queue, eq 6 mu_k [tasks]", None),
         ("eq 7 bound (fastest-first, exponential model)", _fmt(w["eq6"]["eq7_lq"])),
         ("exact heterogeneous M/M/K (CTMC)", _fmt(w["eq6"]["ctmc_lq"])),
         (f"eq 1 Lee-Longton approx (SCV={scv})", _fmt(w["eq6"]["eq1_lq"])),
@@ -207,7 +222,9 @@ def _print_table(result: dict) -> None:
             else:
                 table.add_row(escape(label), *[escape(per_w[n][r][1]) for n in group])
         console.print(table)
-    console.print("Queues are mean numbers of waiting tasks. eq 7 is exact for a chain whose "
+    console.print("Queues are time-average numbers of waiting tasks of continuous-time "
+                  "models: compare them with the time-average queue of `./wms evaluate`, not "
+                  "its after-decision count. eq 7 is exact for a chain whose "
                   "busy robots are always the fastest: below the exact exponential-model value "
                   "(CTMC); both assume exponential service, the engine's routes are far less "
                   "variable (SCV above). `--help` explains every key of --json.",

@@ -26,7 +26,13 @@ ppo     PPO training on config/paper.yaml warehouse 1: our PPO (on the batched e
         on the same Gymnasium env, same network and hyperparameters, each trainer in its
         own process: env-steps/s, the time split (env / rest of rollout / updates), peak
         RSS, and the trained policies' mean queue on the same evaluation seeds; the
-        verdict on the 3x target against MaskablePPO. See wms_tools/bench/ppo.py.
+        verdict on the 3x target against MaskablePPO; "ours_fast" is the "fast" profile's
+        update on the same rollouts (does it learn as Table I's?). Its "throughput" part:
+        env-steps/s at N = 8 and 1024 copies for the Table I and the per-robot network,
+        split into engine / observation / forward and sampling / update, beside
+        MaskablePPO at the same N, the update's GFLOP/s against the machine's matmul
+        GFLOP/s, and the targets (30,000 env-steps/s, engine 1M slots/s, RSS < 1.5 GB).
+        See wms_tools/bench/ppo.py and wms_tools/bench/throughput.py.
 fed     Federated rounds over ROS: the real fed_server process (signed) and emulated WMSs
         in the bench process, for the paper's 3 warehouses (M-bar 3) and for 30 (M-bar
         10): round latency from the last update sent to every client holding the checked
@@ -353,8 +359,14 @@ def ppo_training_vs_sb3(quick: bool, seed: int, updates: int | None, envs: int |
                              updates=updates or size.ppo_updates, seed=seed,
                              eval_warehouses=size.ppo_eval_warehouses,
                              eval_slots=size.ppo_eval_slots)
-    return ppo_bench.compare(spec, log=lambda msg: print(f"wms bench: {msg}", file=sys.stderr,
-                                                          flush=True))
+    from wms_tools.bench import throughput
+
+    def log(msg: str) -> None:
+        print(f"wms bench: {msg}", file=sys.stderr, flush=True)
+
+    out = ppo_bench.compare(spec, log=log)
+    out["throughput"] = throughput.compare(quick, seed, log=log)
+    return out
 
 
 # Federation --------------------------------------------------------------------------

@@ -10,22 +10,28 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import textwrap
 
 from sim_warehouse.config import ConfigError, load_preset
+from sim_warehouse.stats import mean_ci
 from sim_warehouse.theory import warehouse_analysis
 from wms_scheduler.evaluation import METRICS, evaluate, resolve_policies
-from wms_scheduler.policies import HEURISTICS
+from wms_scheduler.policies import HEURISTICS, REFERENCES
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
 from wms_tools.cli import COMMANDS
 from wms_tools.cli.common import parse_rates, print_result, run_command
 
 PROG = "wms evaluate"
 
-_METRIC_KEYS = "\n".join(f"    {k:<27}{v}" for k, v in METRICS.items())
+_METRIC_KEYS = "\n".join(textwrap.fill(v, 93, initial_indent=f"    {k:<27}",
+                                       subsequent_indent=" " * 31) for k, v in METRICS.items())
 
 EPILOG = f"""\
 --policy takes
     a heuristic:          {', '.join(HEURISTICS)};
+    a reference:          {', '.join(REFERENCES)} (a rollout policy: at each decision it
+                          simulates candidate decisions ahead under `nearest` and takes
+                          the best; not learned, a yardstick of what scheduling can gain);
     a checkpoint file:    DIR/warehouse_<m>/checkpoint.pt of `./wms train`; its agent
                           schedules every warehouse evaluated (most probable action);
     a run directory:      DIR of `./wms train`; each warehouse its own checkpoint.
@@ -40,7 +46,9 @@ the same numbers; the same preset, rates, warehouses and seed give every policy 
 arrivals (paired comparisons); --warehouse or --rates change the batch and so the draws.
 
 JSON (--json): one object with the keys
-    policy, preset, warehouse  the arguments (warehouse: m or null for all)
+    policy, against, preset, warehouse
+                               the arguments (against: null without --against; warehouse:
+                               m or null for all)
     rates_override             [LI, LO] or null
     episodes, seed, warmup_slots, confidence (0.95)
     reward                     {{kind, k1, k2}}
@@ -48,18 +56,24 @@ JSON (--json): one object with the keys
     warehouse, warehouse_id    "warehouse_<m>", m
     lambda_I_per_min, lambda_O_per_min
     rho, stable                lambda / sum mu_k (route model, as `./wms analyze`), rho < 1
-    policy_source              {{kind: "heuristic" | "checkpoint", name (heuristic or file),
+    rho_slotted                the same with every task rounded up to whole slots, the load
+                               the engine runs at (`./wms analyze`)
+    policy_source              {{kind: "heuristic" | "checkpoint" | "reference",
+                               name (heuristic, reference or file),
                                trained_on: the checkpoint's warehouse or null}}
     episodes, slots, engine_seed
                                episodes, counted slots per episode, the engine's seed
+    minus_against              with --against: {{mean_queue, time_avg_queue, mean_wait_s}},
+                               each {{mean, ci_half_width}} of (policy - against) per episode
     and for each statistic below {{mean, ci_half_width}} (ci_half_width null with 1 episode):
 {_METRIC_KEYS}
     theory                     {{ctmc_lq, eq7_lq, eq1_lq}} of `./wms analyze` (null if rho >= 1):
-                               mean waiting tasks of continuous-time models. Not the same
-                               quantity as mean_queue, which counts right after each
-                               decision: the slotted run's time average of waiting tasks is
-                               about mean_queue + lambda slot_s / 2 (arrivals wait for the
-                               next decision), and slotting lengthens service too
+                               time-average waiting tasks of continuous-time models, to
+                               compare with time_avg_queue (= arrival rate x mean_wait_s by
+                               Little's law), not with mean_queue, which counts right after
+                               each decision and misses about lambda slot_s / 2 tasks that
+                               arrived during the slot; slotting lengthens service too
+                               (`./wms analyze`: rho with the slot)
     warnings                   list of strings, e.g. "unstable: rho = 1.07 >= 1 (...)": the
                                queue then grows through the episode and its mean depends on
                                the episode length (also on stderr)
@@ -87,6 +101,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="slots at the start of each episode left out of the statistics")
     p.add_argument("--reward", choices=REWARD_KINDS, default="paper",
                    help="reward reported (default paper: eq 11)")
+    p.add_argument("--against", metavar="NAME_OR_PATH",
+                   help="a second policy on the same episodes: the paired difference (policy "
+                        "- this one) of the queues per episode, with its 95%% CI")
     p.add_argument("--threads", type=int, default=1, help="torch threads for a checkpoint")
     p.add_argument("--json", action="store_true", help="print one JSON object and nothing else")
     return p
@@ -126,36 +143,48 @@ def prepare(args):
                               f"{cfg.episode_slots})")
     reward_cfg = RewardConfig(args.reward)
     policies, sources = resolve_policies(args.policy, cfgs, args.seed, args.sample)
-    return rates, cfgs, policies, sources, reward_cfg
+    against = (None if args.against is None else
+               resolve_policies(args.against, cfgs, args.seed, args.sample)[0])
+    return rates, cfgs, (policies, against), sources, reward_cfg
 
 
 def run(args, prepared) -> dict:
     """The --json object."""
-    rates, cfgs, policies, sources, reward_cfg = prepared
+    rates, cfgs, (policies, against), sources, reward_cfg = prepared
     import torch  # the agents' forward passes; small networks want one thread
 
     torch.set_num_threads(args.threads)
     results = evaluate(cfgs, policies, episodes=args.episodes, seed=args.seed,
                        reward_cfg=reward_cfg, warmup=args.warmup)
+    # the same configurations and seed: the same arrivals, episode by episode (paired)
+    baseline = (None if against is None else
+                evaluate(cfgs, against, episodes=args.episodes, seed=args.seed,
+                         reward_cfg=reward_cfg, warmup=args.warmup))
     out = []
-    for res, src in zip(results, sources):
+    for i, (res, src) in enumerate(zip(results, sources)):
         cfg = res.config
         theory = warehouse_analysis(cfg)
         entry = {
             "warehouse": cfg.name, "warehouse_id": cfg.warehouse_id,
             "lambda_I_per_min": cfg.rate_storage_per_min,
             "lambda_O_per_min": cfg.rate_retrieval_per_min,
-            "rho": res.rho, "stable": res.rho < 1,
+            "rho": res.rho, "stable": res.rho < 1, "rho_slotted": theory["rho_slotted"],
             "policy_source": src._asdict(),
             "episodes": res.episodes, "slots": res.slots, "engine_seed": res.engine_seed,
         }
         for k, est in res.estimates.items():
             entry[k] = {"mean": est.mean, "ci_half_width": _num(est.half_width)}
+        if baseline is not None:
+            entry["minus_against"] = {}
+            for k in ("mean_queue", "time_avg_queue", "mean_wait_s"):
+                m, h = mean_ci(res.samples[k] - baseline[i].samples[k])
+                entry["minus_against"][k] = {"mean": m, "ci_half_width": _num(h)}
         entry["theory"] = {k: theory[k] for k in ("ctmc_lq", "eq7_lq", "eq1_lq")}
         # only the route model's instability matters to a run (analyze also notes eq 6's)
         entry["warnings"] = [m for m in theory["warnings"] if m.startswith("unstable:")]
         out.append(entry)
-    return {"policy": args.policy, "sample": args.sample, "preset": str(args.preset),
+    return {"policy": args.policy, "against": args.against, "sample": args.sample,
+            "preset": str(args.preset),
             "warehouse": args.warehouse,
             "rates_override": list(rates) if rates is not None else None,
             "episodes": args.episodes, "seed": args.seed, "warmup_slots": args.warmup,
@@ -171,7 +200,8 @@ def _pm(stat: dict) -> str:
     return f"{m:.{decimals}f} ± {h:.{decimals}f}"
 
 
-_ROWS = (("mean queue", "mean_queue"), ("wait [s]", "mean_wait_s"),
+_ROWS = (("queue after decision", "mean_queue"), ("queue, time average", "time_avg_queue"),
+         ("wait to dispatch [s]", "mean_wait_s"),
          ("throughput [/min]", "throughput_per_min"),
          ("arrivals [/min]", "arrival_rate_per_min"), ("utilisation", "utilization"),
          ("reward per slot", "reward_per_slot"), ("episode reward", "episode_reward"))
@@ -192,18 +222,27 @@ def _print_table(result: dict) -> None:
     table.add_row(escape("lambda_I, _O [/min]"),
                   *(f"{w['lambda_I_per_min']:g}, {w['lambda_O_per_min']:g}" for w in ws))
     table.add_row("rho", *(f"{w['rho']:.3f}" for w in ws))
+    table.add_row("rho with the slot", *(f"{w['rho_slotted']:.3f}" for w in ws))
     table.add_section()
     for label, key in _ROWS:
         table.add_row(escape(label), *(escape(_pm(w[key])) for w in ws))
+    if result["against"] is not None:
+        table.add_section()
+        for label, key in (("after decision - against", "mean_queue"),
+                           ("time average - against", "time_avg_queue")):
+            table.add_row(escape(label),
+                          *(escape(_pm(w["minus_against"][key])) for w in ws))
     table.add_section()
-    for label, key in (("theory Lq: CTMC", "ctmc_lq"), ("theory Lq: eq 1", "eq1_lq")):
+    for label, key in (("theory Lq: CTMC", "ctmc_lq"), ("theory Lq: eq 7", "eq7_lq"),
+                       ("theory Lq: eq 1", "eq1_lq")):
         table.add_row(label, *("inf" if w["theory"][key] is None else f"{w['theory'][key]:.3g}"
                                for w in ws))
     console = Console()
     console.print(table)
-    console.print("± is the 95% t interval over episodes. The mean queue counts waiting tasks "
-                  "right after each decision; the theory rows are continuous-time models "
-                  "(see --help).", highlight=False)
+    console.print("± is the 95% t interval over episodes. Queues count waiting tasks: right "
+                  "after each decision, or averaged over time (arrivals within a slot "
+                  "included). Theory Lq is a time average of continuous-time models: compare "
+                  "it with the time average (see --help).", highlight=False)
 
 
 def _prepare_and_run(args: argparse.Namespace) -> int:

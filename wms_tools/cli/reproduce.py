@@ -11,7 +11,10 @@ and over the rate grid of Figs 7-8, and writes to --out (default runs/<UTC time>
   fig4_reward.png, fig5_queue.png, fig6_bounds.png, fig7_fl_grid.png, fig8_dl_grid.png
   models/        the trained checkpoints (./wms evaluate --policy models/<run>)
 
---quick runs the same code with fewer seeds, updates and episodes.
+Training uses the "fast" profile (wms_scheduler.trainer.PROFILES: 256 copies of each
+warehouse, 16 minibatches per epoch); the ablation and the per-robot runs train on a
+part of the budget (Plan.ablation_episodes, Plan.per_robot_episodes). --quick runs the
+same code with fewer seeds and episodes.
 """
 
 from __future__ import annotations
@@ -33,9 +36,10 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="wms reproduce", description=COMMANDS["reproduce"],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__)
-    p.add_argument("--quick", action="store_true", help="fewer seeds, updates and episodes")
+    p.add_argument("--quick", action="store_true", help="fewer seeds and episodes")
     p.add_argument("--seeds", type=int, help="training seeds (default 5; --quick 2)")
-    p.add_argument("--updates", type=int, help="PPO updates per warehouse (default 24)")
+    p.add_argument("--episodes", type=int, help="training episodes per warehouse, FL and "
+                   "DL (default 5000, the paper's budget; --quick 8)")
     p.add_argument("--preset", default="paper")
     p.add_argument("--out", type=Path, help="output directory (default runs/<UTC time>)")
     return p
@@ -44,7 +48,7 @@ def parser() -> argparse.ArgumentParser:
 def _run(args: argparse.Namespace) -> int:
     plan = reproduce.QUICK if args.quick else reproduce.Plan()
     load_preset(args.preset)
-    for key in ("seeds", "updates"):
+    for key in ("seeds", "episodes"):
         value = getattr(args, key)
         if value is not None:
             if value < 1:

@@ -34,7 +34,7 @@ from wms_scheduler.networks import NETWORKS
 from wms_scheduler.observation import OBSERVATIONS
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
-from wms_scheduler.trainer import WarehouseLearner, train_seed
+from wms_scheduler.trainer import PROFILES, WarehouseLearner, learners_for, train_seed
 from wms_tools.cli import COMMANDS
 from wms_tools.cli.common import new_run_dir, run_command
 from wms_tools.experiments import plots
@@ -59,7 +59,12 @@ def parser() -> argparse.ArgumentParser:
                    help="inproc: the batched engine in this process")
     p.add_argument("--preset", default="paper")
     p.add_argument("--episodes", type=int, default=200, help="episodes per warehouse")
-    p.add_argument("--envs", type=int, default=8, help="parallel copies of each warehouse")
+    p.add_argument("--profile", choices=list(PROFILES), default="fast",
+                   help="fast: 256 copies, 16 minibatches per epoch, lr 3e-4 (about 25x the "
+                        "env-steps/s); paper: 8 copies, Table I's minibatch 20 and lr 1e-4. "
+                        "--envs and the PPO flags below override its values (default fast)")
+    p.add_argument("--envs", type=int, help="parallel copies of each warehouse "
+                   "(default: the profile's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, help="output directory (default runs/<UTC time>)")
     p.add_argument("--resume", action="store_true", help="continue from <out>'s checkpoints")
@@ -83,6 +88,9 @@ def parser() -> argparse.ArgumentParser:
         elif f.type in ("bool", bool):
             p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"),
                            default=f.default, help=f"PPO: {name} (default {f.default})")
+        elif name in _PROFILE_FIELDS:
+            kind = float if isinstance(f.default, float) else int
+            p.add_argument(flag, type=kind, help=f"PPO: {name} (default: the profile's)")
         else:
             kind = float if isinstance(f.default, float) else int
             p.add_argument(flag, type=kind, default=f.default,
@@ -93,6 +101,8 @@ def parser() -> argparse.ArgumentParser:
 #: PPOConfig fields without a flag of their own: the seed is --seed, robot_features
 #: follows from the observation, hidden has its own parser
 _NOT_FLAGS = ("hidden", "seed", "robot_features")
+#: PPOConfig fields a Profile sets: their flags default to the profile's
+_PROFILE_FIELDS = ("rollout_steps", "num_minibatches", "learning_rate")
 
 
 def _hidden(text: str) -> tuple[int, ...]:
@@ -107,11 +117,11 @@ def _hidden(text: str) -> tuple[int, ...]:
 
 def ppo_config(args) -> PPOConfig:
     values = {n: getattr(args, n) for n in PPOConfig.__dataclass_fields__
-              if n not in _NOT_FLAGS}
+              if n not in _NOT_FLAGS and getattr(args, n) is not None}
     if values["network"] == "per_robot" and args.observation != "per_robot":
         raise ConfigError(f"--network per_robot: needs --observation per_robot (robot blocks "
                           f"of the same features for every robot), not {args.observation!r}")
-    return PPOConfig(seed=args.seed, hidden=args.hidden, **values)
+    return PROFILES[args.profile].ppo(seed=args.seed, hidden=args.hidden, **values)
 
 
 def _checked(args: argparse.Namespace):
@@ -119,6 +129,8 @@ def _checked(args: argparse.Namespace):
     try:
         configs = load_preset(args.preset)
         ppo = ppo_config(args)
+        if args.envs is None:
+            args.envs = PROFILES[args.profile].envs
         reward_cfg = RewardConfig(args.reward)
         train_seed(args.seed, 0)   # in range, or the one-line error
         fed = FedConfig(m_bar=args.m_bar, local_epochs=args.local_epochs,
@@ -142,8 +154,9 @@ def _run(args: argparse.Namespace) -> int:
         if args.resume and ckpt.exists():
             learners.append(_resumed(WarehouseLearner.load, ckpt))
         else:
-            learners.append(WarehouseLearner.create(cfg, args.envs, args.seed, ppo,
-                                                    args.observation, reward_cfg))
+            (learner,) = learners_for([cfg], args.envs, args.seed, ppo, args.observation,
+                                      reward_cfg)
+            learners.append(learner)
     trainer = None
     if args.mode == "fl":
         try:
@@ -189,7 +202,8 @@ def _run(args: argparse.Namespace) -> int:
             bar.update(task, completed=sum(min(ln.episodes, args.episodes) for ln in learners),
                        status=f"{status}  {rate:,.0f} steps/s")
     _save(learners, trainer, out)
-    summary = {"mode": args.mode, "preset": args.preset, "seed": args.seed, "envs": args.envs,
+    summary = {"mode": args.mode, "preset": args.preset, "seed": args.seed,
+               "profile": args.profile, "envs": args.envs,
                "episodes": args.episodes, "wall_s": time.monotonic() - start,
                "ppo": vars(ppo) | {"hidden": list(ppo.hidden)},
                "fed": dataclasses.asdict(fed) if trainer else None,

@@ -44,14 +44,15 @@ MODE_STYLE = {"fl": ("FL (federated)", "tab:blue"), "dl": ("DL (independent)", "
 
 
 def band_curves(curves: dict, key: str, ylabel: str, path: Path, title: str) -> Path:
-    """Figs 4-5: per warehouse, FL and DL mean over seeds with the 95% band, by episode."""
+    """Figs 4-5: per warehouse, FL and DL mean over seeds with the 95% band, by episode
+    (c["episode"]: the episode each point ends its moving average at)."""
     names = list(curves["fl"])
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.8), squeeze=False)
     for ax, name in zip(axes[0], names):
         for mode, (label, colour) in MODE_STYLE.items():
             c = curves[mode][name][key]
             m, h = np.asarray(c["mean"]), np.nan_to_num(np.asarray(c["ci95"], float))
-            ep = np.arange(1, len(m) + 1)
+            ep = np.asarray(c.get("episode") or np.arange(1, len(m) + 1))
             ax.plot(ep, m, color=colour, label=label)
             ax.fill_between(ep, m - h, m + h, color=colour, alpha=0.2)
         ax.set(title=name, xlabel="episode", ylabel=ylabel)
@@ -75,14 +76,17 @@ def policies_and_bounds(evaluation: dict, theory: dict, path: Path, title: str) 
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4), squeeze=False)
     x = np.arange(len(policies))
     for ax, name in zip(axes[0], names):
-        means = [evaluation[k][name]["mean"] for k, _ in policies]
-        errs = [np.nan_to_num(evaluation[k][name]["ci95"]) for k, _ in policies]
+        # theory describes the time average: compare it with that where it was measured
+        rows = [evaluation[k][name].get("time_avg_queue", evaluation[k][name])
+                for k, _ in policies]
+        means = [r["mean"] for r in rows]
+        errs = [np.nan_to_num(r["ci95"]) for r in rows]
         ax.bar(x, means, yerr=errs, capsize=4,
                color=["tab:blue", "tab:orange", "tab:purple", "tab:red"])
         for key, label, colour, style in lines:
             ax.axhline(theory[name][key], color=colour, linestyle=style, label=label)
         ax.set_xticks(x, [lab for _, lab in policies])
-        ax.set(title=name, ylabel="mean tasks waiting")
+        ax.set(title=name, ylabel="time-average tasks waiting")
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3, axis="y")
     fig.suptitle(title)

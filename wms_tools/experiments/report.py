@@ -10,14 +10,17 @@ from pathlib import Path
 from wms_tools.experiments import plots
 
 FIGURES = {
-    "fig4_reward.png": "Fig 4: episode reward (eq 11) per episode, FL vs DL, mean and 95% band "
-                       "over {seeds} seeds, {updates} PPO updates per warehouse",
-    "fig5_queue.png": "Fig 5: mean tasks waiting per episode during training, FL vs DL, mean "
-                      "and 95% band over {seeds} seeds",
-    "fig6_bounds.png": "Fig 6: mean queue of the trained FL and DL policies (sampled actions, "
-                       "{eval_episodes} held-out episodes per seed, 95% CI over seeds) beside "
-                       "fcfs_fastest, nearest (95% CI over episodes), the eq 7 bound, the exact "
-                       "M/M/K value, eq 1 and the pooled lower bound",
+    "fig4_reward.png": "Fig 4: episode reward (eq 11) over all {episodes}+ training episodes per "
+                       "warehouse (moving average over {curve_window} episodes), FL vs DL, "
+                       "mean and 95% band over {seeds} seeds; '{profile}' training profile",
+    "fig5_queue.png": "Fig 5: mean tasks waiting after each decision per training episode "
+                      "(moving average over {curve_window} episodes), FL vs DL, mean and 95% "
+                      "band over {seeds} seeds",
+    "fig6_bounds.png": "Fig 6: time-average tasks waiting of the trained FL and DL policies "
+                       "(sampled actions, {eval_episodes} held-out episodes per seed, 95% CI "
+                       "over seeds) beside fcfs_fastest, nearest (95% CI over episodes), the "
+                       "eq 7 bound, the exact M/M/K value, eq 1 and the pooled lower bound "
+                       "(time averages too)",
     "fig7_fl_grid.png": "Fig 7: mean queue of the FL policies over lambda_I x lambda_O in 1..6 "
                         "per minute ({grid_episodes} episodes per point and seed, mean over "
                         "seeds); x: rho >= 1",
@@ -59,14 +62,19 @@ def verdict(results: dict) -> list[str]:
     lines = []
     for name in results["warehouses"]:
         fl, dl = ev["fl"][name], ev["dl"][name]
-        best = min(("fcfs_fastest", "nearest"), key=lambda k: ev[k][name]["mean"])
-        better = "FL below DL" if fl["mean"] < dl["mean"] else "FL not below DL"
+        q = results["quality"][name]
+        best = q["best_heuristic"]
+        pr = results["paired"][name]
+        paired = _reading(pr["reward"]["fl_minus_dl"], pr["queue"]["fl_minus_dl"])
+        no_worse = [label for key, label in (("fl", "FL"), ("fl_greedy", "FL greedy"),
+                                             ("dl", "DL"), ("dl_greedy", "DL greedy"))
+                    if q[key]["no_worse"]]
         lines.append(
-            f"{name}: {better} by {abs(fl['mean'] - dl['mean']):.3f} tasks "
-            f"({'intervals overlap' if _overlap(fl, dl) else 'intervals apart'}); best "
-            f"heuristic {best} {ev[best][name]['mean']:.3f}: FL "
-            f"{'within' if _overlap(fl, ev[best][name]) else 'outside'} its interval, DL "
-            f"{'within' if _overlap(dl, ev[best][name]) else 'outside'}.")
+            f"{name}: evaluation FL {_pm(fl)} vs DL {_pm(dl)} "
+            f"({'intervals overlap' if _overlap(fl, dl) else 'intervals apart'}); paired "
+            f"over seeds, end of training: {paired}"
+            f"; best heuristic {best} {q['best_heuristic_mean']:.3f}: no worse than it: "
+            f"{', '.join(no_worse) or 'none of the trained policies'}.")
     grid = results["grid"]
     wins = sum(f < d for name in results["warehouses"]
                for rf, rd in zip(grid["fl"][name], grid["dl"][name]) for f, d in zip(rf, rd))
@@ -87,34 +95,115 @@ def verdict(results: dict) -> list[str]:
     return lines
 
 
+def _paired_section(results: dict) -> list[str]:
+    pr = results.get("paired")
+    if not pr:
+        return []
+    out = ["## The paper's claims, paired over seeds", "",
+           f"Seed s's FL run against seed s's DL run (same initial model, same training "
+           f"seeds); {pr['tail']}; FL - DL, mean +- 95% CI over {len(pr['seeds'])} seeds. "
+           "Figs 4-5 claim FL converges to a higher reward and a lower queue.", "",
+           "| warehouse | reward FL - DL | queue FL - DL | reading |", "|---|---|---|---|"]
+    for name in results["warehouses"]:
+        r, q = pr[name]["reward"]["fl_minus_dl"], pr[name]["queue"]["fl_minus_dl"]
+        out.append(f"| {name} | {_pm(r)} | {_pm(q)} | {_reading(r, q)} |")
+    ev, th = results["evaluation"], results["theory"]
+    out += ["", "Fig 6 claims the trained policies stay below the eq 7 bound (time averages):",
+            "", "| warehouse | eq 7 bound | FL time average | DL time average |",
+            "|---|---|---|---|"]
+    for name in results["warehouses"]:
+        cells = []
+        for mode in ("fl", "dl"):
+            t = ev[mode][name].get("time_avg_queue")
+            below = t is not None and t["mean"] + _h(t) < th[name]["eq7_lq"]
+            cells.append("-" if t is None else
+                         f"{_pm(t)} ({'below' if below else 'not below'})")
+        out.append(f"| {name} | {th[name]['eq7_lq']:.3f} | {cells[0]} | {cells[1]} |")
+    return out + [""]
+
+
+def _reading(r: dict, q: dict) -> str:
+    def side(x, better_high):
+        if _h(x) == 0 or abs(x["mean"]) <= _h(x):
+            return "no difference shown"
+        return "FL better" if (x["mean"] > 0) == better_high else "DL better"
+    return f"reward: {side(r, True)}; queue: {side(q, False)}"
+
+
+def _quality_section(results: dict) -> list[str]:
+    qual = results.get("quality")
+    if not qual:
+        return []
+    out = ["## Against the best heuristic, and the headroom", "",
+           "Trained policy minus the best heuristic (after decision, the same held-out "
+           "episodes), mean +- 95% CI over seeds; 'no worse' if the interval reaches 0 or "
+           "below. Gap closed: (best heuristic - policy) / (best heuristic - rollout "
+           "reference); 1 = as good as the reference, 0 = the heuristic, < 0 worse.", "",
+           "| warehouse | best heuristic | policy | minus best | no worse | gap closed |",
+           "|---|---|---|---|---|---|"]
+    for name in results["warehouses"]:
+        row = qual[name]
+        for key, label in POLICY_ROWS[:4]:
+            r = row[key]
+            gap = r.get("gap_closed")
+            out.append(f"| {name} | {row['best_heuristic']} {row['best_heuristic_mean']:.3f} | "
+                       f"{label} | {_pm(r['minus_best'])} | "
+                       f"{'yes' if r['no_worse'] else 'no'} | "
+                       f"{'-' if gap is None else f'{gap:.2f}'} |")
+    return out + [""]
+
+
 def _pm(x: dict) -> str:
     h = x.get("ci95")
     return f"{x['mean']:.3f}" + ("" if h is None or h != h else f" +- {h:.3f}")
 
 
+POLICY_ROWS = (("fl", "FL, sampled actions"), ("fl_greedy", "FL, most probable action"),
+               ("dl", "DL, sampled actions"), ("dl_greedy", "DL, most probable action"),
+               ("fcfs_fastest", "fcfs_fastest"), ("nearest", "nearest"),
+               ("rollout", "rollout reference (not learned)"))
+
+
+def _cell(x: dict | None) -> str:
+    return "-" if x is None else _pm(x)
+
+
 def markdown(results: dict) -> str:
     plan, ev, th = results["plan"], results["evaluation"], results["theory"]
+    tr = results.get("training", {})
     out = [f"# Results: preset {results['preset']}", "",
            f"Generated by `./wms reproduce` from results.json. Commit {results['commit']}; "
-           f"{plan['seeds']} seeds; {plan['updates']} PPO updates per warehouse "
-           f"({plan['envs']} parallel copies x {plan['rollout_steps']} steps each); FL with "
-           f"Omega = {plan['omega']}, M-bar = {plan['m_bar']}; training "
+           f"{plan['seeds']} seeds; {tr.get('main_episodes', '?')} training episodes of "
+           f"720 slots per warehouse, FL and DL ({tr.get('main_updates', '?')} PPO updates of "
+           f"{plan['envs']} parallel copies x {plan['rollout_steps']} steps, profile "
+           f"'{plan['profile']}'); FL with Omega = {plan['omega']}, M-bar = {plan['m_bar']}; "
+           f"{tr.get('env_steps', 0) / 1e6:.0f}M env steps in all; training "
            f"{results['train_wall_s']:.0f} s, all {results['wall_s']:.0f} s.", "",
-           "Mean tasks waiting after each decision, held-out episodes; FL and DL: mean over "
-           "seeds +- 95% CI over seeds (each seed's policy sampling its actions over "
-           f"{plan['eval_episodes']} episodes); heuristics: +- 95% CI over episodes.", ""]
+           "Held-out episodes. Three measures: *after decision*, tasks waiting right after "
+           "each slot's decision (eq 10's Q, what the reward sees); *time average*, tasks "
+           "waiting averaged over time (what Little's law, eq 1, eq 7 and the CTMC describe: "
+           "the bounds are compared with this column only); *wait*, seconds from arrival to "
+           "dispatch. FL and DL: mean over seeds +- 95% CI over seeds (each seed's policy over "
+           f"{plan['eval_episodes']} episodes); heuristics and the rollout reference: +- 95% "
+           "CI over episodes.", ""]
     for name in results["warehouses"]:
-        out += [f"## {name} (rho {th[name]['rho']:.3f})", "", "| policy or bound | mean queue |",
-                "|---|---|"]
-        for key, label in (("fl", "FL"), ("dl", "DL"), ("fcfs_fastest", "fcfs_fastest"),
-                           ("nearest", "nearest")):
-            out.append(f"| {label} | {_pm(ev[key][name])} |")
+        out += [f"## {name} (rho {th[name]['rho']:.3f})", "",
+                "| policy or bound | after decision | time average | wait [s] |",
+                "|---|---|---|---|"]
+        for key, label in POLICY_ROWS:
+            if key in ev:
+                e = ev[key][name]
+                out.append(f"| {label} | {_pm(e)} | {_cell(e.get('time_avg_queue'))} | "
+                           f"{_cell(e.get('mean_wait_s'))} |")
         for key, label in (("eq7_lq", "eq 7 bound"), ("ctmc_lq", "exact M/M/K (CTMC)"),
                            ("eq1_lq", "eq 1 approximation"),
                            ("pooled_lq_lower", "pooled-server lower bound")):
-            out.append(f"| {label} | {th[name][key]:.3f} |")
+            out.append(f"| {label} | - | {th[name][key]:.3f} | - |")
         out.append("")
+    out += _paired_section(results) + _quality_section(results)
     out += ["## Ablation: Omega (local epochs) and M-bar (warehouses per round)", "",
+            f"Trained on {plan['ablation_episodes']} episodes per warehouse (the main "
+            "setting's row too), mean queue after decision, sampled actions.", "",
             "| Omega | M-bar | seeds | " + " | ".join(results["warehouses"]) + " |",
             "|---|---|---|" + "---|" * len(results["warehouses"])]
     for row in results["ablation"]:
@@ -126,7 +215,9 @@ def markdown(results: dict) -> str:
             "A per-robot agent (`--network per_robot --observation per_robot`: weights shared "
             "over robots, so its shapes do not depend on the fleet size) on "
             "config/mixed_fleets.yaml, whose warehouses federate although their fleets differ; "
-            f"{plan['per_robot_seeds']} seeds.", "",
+            f"{plan['per_robot_seeds']} seed(s), {plan['per_robot_episodes']} training "
+            "episodes per warehouse (less than a tenth of the main budget: its network "
+            "costs about 8x the MLP's per step).", "",
             "| warehouse | robots | rho | FL per-robot | DL per-robot | fcfs_fastest | nearest |",
             "|---|---|---|---|---|---|---|"]
     for name, k in mixed["fleets"].items():

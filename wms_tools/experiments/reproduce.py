@@ -30,31 +30,44 @@ GRID = tuple(range(1, 7))   # lambda_I and lambda_O per minute, Figs 7-8
 @dataclasses.dataclass(frozen=True)
 class Plan:
     seeds: int = 5
-    updates: int = 24          # PPO updates per warehouse (FL: rounds x Omega)
-    envs: int = 8              # parallel copies of each warehouse
-    rollout_steps: int = 256
-    learning_rate: float = 1e-3
+    episodes: int = 5000       # per warehouse, of episode_slots slots: the paper's budget
+    profile: str = "fast"      # wms_scheduler.trainer.PROFILES: copies and PPO batch
+    envs: int = 256            # parallel copies of each warehouse
+    rollout_steps: int = 64
     omega: int = 1             # FL local epochs per round
     m_bar: int = 3             # FL warehouses per round
     eval_episodes: int = 30
     grid_episodes: int = 4
     ablation: tuple = ((4, 3), (1, 1))   # (Omega, M-bar) besides the main one
     ablation_seeds: int = 2
-    per_robot_seeds: int = 2   # the shared-weights agent: mixed fleets, and paper beside MLP
+    ablation_episodes: int = 1000        # a fifth of the budget: the ablation compares
+    per_robot_seeds: int = 1   # the shared-weights agent: mixed fleets, and paper beside MLP
+    per_robot_episodes: int = 400        # its network costs about 8x the MLP's per step
+    reference: bool = True     # the rollout policy (wms_scheduler.rollout) beside them
+    curve_window: int = 250    # Figs 4-5: moving average over this many episodes
+    curve_stride: int = 10     # and one point every this many
     optimum_updates: int = 150  # PPO on config/small.yaml against ./wms optimal's optimum
     optimum_copies: int = 1024  # evaluation: copies x slots (after a warm-up of slots / 6)
     optimum_slots: int = 1800
 
+    def updates(self, episodes: int, episode_slots: int, omega: int = 1) -> int:
+        """PPO updates per warehouse for at least `episodes` whole episodes (each copy
+        runs whole episodes; a multiple of omega, so FL runs whole rounds)."""
+        slots = -(-episodes // self.envs) * episode_slots    # per copy
+        rounds = -(-slots // (self.rollout_steps * omega))
+        return max(1, rounds) * omega
 
-QUICK = Plan(seeds=2, updates=6, envs=2, rollout_steps=256, eval_episodes=6, grid_episodes=1,
-             ablation=((2, 3), (1, 1)), ablation_seeds=1, per_robot_seeds=1,
+
+QUICK = Plan(seeds=2, episodes=8, envs=8, rollout_steps=64, eval_episodes=6, grid_episodes=1,
+             ablation=((2, 3), (1, 1)), ablation_seeds=1, ablation_episodes=4,
+             per_robot_seeds=1, per_robot_episodes=4, curve_window=2, curve_stride=1,
              optimum_updates=10, optimum_copies=64, optimum_slots=600)
 
 MIXED = "mixed_fleets"   # config/mixed_fleets.yaml: 6, 10 and 14 robots
 
 
 def train_job(preset: str, mode: str, seed: int, plan: Plan, omega: int, m_bar: int,
-              out: Path, network: str = "mlp") -> dict:
+              out: Path, network: str = "mlp", episodes: int | None = None) -> dict:
     """One training run of all warehouses (a separate process): saves the checkpoints
     under `out` and returns the per-episode logs. network "per_robot" observes
     "per_robot" too (weights shared over robots: any fleet size)."""
@@ -62,31 +75,34 @@ def train_job(preset: str, mode: str, seed: int, plan: Plan, omega: int, m_bar: 
 
     from fed_server.rounds import FedConfig
     from wms_scheduler.federated import FederatedTrainer
-    from wms_scheduler.ppo import PPOConfig
-    from wms_scheduler.trainer import WarehouseLearner
+    from wms_scheduler.trainer import PROFILES, learners_for
 
     torch.set_num_threads(1)
     start = time.monotonic()
-    ppo = PPOConfig(seed=seed, rollout_steps=plan.rollout_steps,
-                    learning_rate=plan.learning_rate, network=network)
+    ppo = PROFILES[plan.profile].ppo(seed=seed, rollout_steps=plan.rollout_steps,
+                                     network=network)
     observation = "per_robot" if network == "per_robot" else "paper"
-    learners = [WarehouseLearner.create(c, plan.envs, seed, ppo, observation)
-                for c in load_preset(preset)]
+    configs = load_preset(preset)
+    updates = plan.updates(plan.episodes if episodes is None else episodes,
+                           configs[0].episode_slots, omega)
+    learners = learners_for(configs, plan.envs, seed, ppo, observation)
     if mode == "fl":
         fed = FederatedTrainer(learners, FedConfig(m_bar=m_bar, local_epochs=omega, seed=seed),
                                init_seed=seed)
-        for _ in range(plan.updates // omega):
+        for _ in range(updates // omega):
             fed.round()
     else:
-        for _ in range(plan.updates):
+        for _ in range(updates):
             for ln in learners:
                 ln.rollout_and_update()
     for ln in learners:
         ln.save(out / ln.config.name / "checkpoint.pt")
     return {"preset": preset, "network": network, "mode": mode, "seed": seed, "omega": omega,
-            "m_bar": m_bar, "dir": str(out),
+            "m_bar": m_bar, "dir": str(out), "updates": updates,
+            "episodes": min(ln.episodes for ln in learners),
+            "env_steps": sum(ln.agent.steps for ln in learners),
             "wall_s": time.monotonic() - start,
-            "logs": {ln.config.name: _windows(ln, plan.envs) for ln in learners}}
+            "logs": {ln.config.name: _episodes(ln) for ln in learners}}
 
 
 def optimum_job(plan: Plan, out: Path) -> dict:
@@ -130,13 +146,11 @@ def _optimum(job: dict, plan: Plan) -> dict:
                     "updates": plan.optimum_updates, "train_wall_s": job["wall_s"]}}
 
 
-def _windows(learner, envs: int) -> dict:
-    """Per episode window: the mean over the parallel copies (they end windows together)."""
-    log = learner.log
-    n = len(log) // envs
-    reward = np.array([e.reward for e in log[:n * envs]]).reshape(n, envs).mean(1)
-    queue = np.array([e.mean_queue for e in log[:n * envs]]).reshape(n, envs).mean(1)
-    return {"reward": reward.tolist(), "queue": queue.tolist()}
+def _episodes(learner) -> dict:
+    """Every episode's reward and mean queue, in the order they ended (the parallel copies
+    end theirs together, one after another in the log)."""
+    return {"reward": [e.reward for e in learner.log],
+            "queue": [e.mean_queue for e in learner.log]}
 
 
 def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
@@ -148,19 +162,23 @@ def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
     torch.set_num_threads(1)
     started = time.monotonic()
     om, mb = plan.omega, plan.m_bar
-    jobs = [(preset, "mlp", mode, s, om, mb) for mode in ("dl", "fl") for s in range(plan.seeds)]
-    jobs += [(preset, "mlp", "fl", s, o, m) for o, m in plan.ablation
+    jobs = [(preset, "mlp", mode, s, om, mb, plan.episodes) for mode in ("dl", "fl")
+            for s in range(plan.seeds)]
+    jobs += [(preset, "mlp", "fl", s, o, m, plan.ablation_episodes) for o, m in plan.ablation
              for s in range(plan.ablation_seeds)]
-    jobs += [(MIXED, "per_robot", mode, s, om, mb) for mode in ("dl", "fl")
+    jobs += [(MIXED, "per_robot", mode, s, om, mb, plan.per_robot_episodes)
+             for mode in ("dl", "fl") for s in range(plan.per_robot_seeds)]
+    jobs += [(preset, "per_robot", "fl", s, om, mb, plan.per_robot_episodes)
              for s in range(plan.per_robot_seeds)]
-    jobs += [(preset, "per_robot", "fl", s, om, mb) for s in range(plan.per_robot_seeds)]
+    # the longest first, so the pool's two workers end together
+    jobs.sort(key=lambda j: -j[-1] * (5 if j[1] == "per_robot" else 1))
     done = []
     workers = min(len(jobs), max(1, len(os.sched_getaffinity(0))))
     with ProcessPoolExecutor(workers) as pool:
         futures = [pool.submit(optimum_job, plan, out / "models" / "small_optimum")]
         futures += [pool.submit(train_job, pre, mode, s, plan, o, m, out / "models" /
-                                f"{pre}_{net}_{mode}_omega{o}_mbar{m}_seed{s}", net)
-                    for pre, net, mode, s, o, m in jobs]
+                                f"{pre}_{net}_{mode}_omega{o}_mbar{m}_seed{s}", net, ep)
+                    for pre, net, mode, s, o, m, ep in jobs]
         for f in as_completed(futures):
             done.append(f.result())
             if progress:
@@ -174,14 +192,39 @@ def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
     done = [j for j in done if j["mode"] != "optimum"]
     paper = [j for j in done if j["preset"] == preset and j["network"] == "mlp"]
     main = [j for j in paper if (j["omega"], j["m_bar"]) == (plan.omega, plan.m_bar)]
-    results["curves"] = _curves(main, configs)
-    results["evaluation"] = _evaluate_all(main, configs, plan)
+    results["model"] = _export_model(main, out / "model" / f"{Path(preset).stem}.npz")
+    results["training"] = {"jobs": len(done), "env_steps": sum(j["env_steps"] for j in done),
+                           "main_updates": main[0]["updates"] if main else 0,
+                           "main_episodes": min(j["episodes"] for j in main) if main else 0}
+    results["curves"] = _curves(main, configs, plan)
+    results["paired"] = _paired(main, configs, plan)
+    results["evaluation"] = _evaluate_all(main, configs, plan, reference=plan.reference)
+    results["quality"] = _quality(results["evaluation"], configs)
     results["ablation"] = _ablation(paper, configs, plan)
     results["grid"] = _grid(main, configs, plan)
     results["per_robot"] = _per_robot(done, preset, configs, plan)
     results["optimum"] = _optimum(optimum, plan)
     results["wall_s"] = time.monotonic() - started
     return results
+
+
+def _export_model(jobs: list[dict], path: Path) -> dict | None:
+    """The federated model of the first FL seed, as a policy checkpoint (agent, observation,
+    warehouse: arrays and JSON, no pickle) that `./wms demo` federates on from. After the
+    last round every selected warehouse holds the global weights; warehouse 1's file also
+    carries its observation statistics, which the weights were trained with."""
+    from wms_scheduler.trainer import WarehouseLearner, save_checkpoint
+
+    fl = sorted((j for j in jobs if j["mode"] == "fl"), key=lambda j: j["seed"])
+    if not fl:
+        return None
+    source = Path(fl[0]["dir"]) / "warehouse_1" / "checkpoint.pt"
+    learner = WarehouseLearner.load(source)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(path, {"agent": learner.agent.state_dict(),
+                           "observation": learner.env.observation, "config": learner.config})
+    return {"file": path.name, "from": str(source.relative_to(path.parent.parent)),
+            "seed": fl[0]["seed"], "mode": "fl", "bytes": path.stat().st_size}
 
 
 def _commit() -> str:
@@ -205,47 +248,132 @@ def _band(rows: list[list[float]]) -> dict:
     return {"mean": [m for m, _ in ci], "ci95": [h for _, h in ci]}
 
 
-def _curves(jobs: list[dict], configs) -> dict:
-    out = {}
+def _smoothed(y: list[float], window: int, stride: int) -> tuple[list[int], list[float]]:
+    """Moving average over `window` episodes, one point every `stride`: (episode, value)."""
+    y = np.asarray(y, float)
+    w = max(1, min(window, len(y)))
+    avg = np.convolve(y, np.ones(w) / w, mode="valid")[::stride]
+    return list(range(w, w + stride * len(avg), stride)), avg.tolist()
+
+
+def _curves(jobs: list[dict], configs, plan: Plan) -> dict:
+    """Figs 4-5: every episode of every seed, smoothed, then mean and band over seeds."""
+    out: dict = {"window": plan.curve_window, "stride": plan.curve_stride}
     for mode in ("fl", "dl"):
         mine = [j for j in jobs if j["mode"] == mode]
-        out[mode] = {c.name: {k: _band([j["logs"][c.name][k] for j in mine])
-                              for k in ("reward", "queue")} for c in configs}
+        out[mode] = {}
+        for c in configs:
+            out[mode][c.name] = {}
+            for k in ("reward", "queue"):
+                series = [_smoothed(j["logs"][c.name][k], plan.curve_window, plan.curve_stride)
+                          for j in mine]
+                band = _band([v for _, v in series])
+                band["episode"] = series[0][0][:len(band["mean"])]
+                out[mode][c.name][k] = band
     return out
 
 
-def _policy_queues(dirs: list[str], configs, episodes: int) -> list[list[float]]:
-    """Per trained run, per warehouse: the mean queue over the evaluation episodes."""
+def _paired(jobs: list[dict], configs, plan: Plan) -> dict:
+    """The paper's claims over seeds: seed s's FL run against seed s's DL run (the same
+    initial model and training seeds), on the last tenth of the episodes."""
+    by_seed = {m: {j["seed"]: j for j in jobs if j["mode"] == m} for m in ("fl", "dl")}
+    seeds = sorted(set(by_seed["fl"]) & set(by_seed["dl"]))
+    out = {"seeds": seeds, "tail": "the last 10% of each run's episodes"}
+    for c in configs:
+        out[c.name] = {}
+        for k in ("reward", "queue"):
+            tails = {m: [float(np.mean(by_seed[m][s]["logs"][c.name][k][
+                -max(1, len(by_seed[m][s]["logs"][c.name][k]) // 10):])) for s in seeds]
+                for m in ("fl", "dl")}
+            diff = np.subtract(tails["fl"], tails["dl"])
+            mean, half = mean_ci(diff) if len(diff) else (float("nan"), float("nan"))
+            out[c.name][k] = {"fl": tails["fl"], "dl": tails["dl"],
+                              "fl_minus_dl": {"mean": mean, "ci95": half}}
+    return out
+
+
+#: the heuristics every evaluation reports, and the non-learning reference
+HEURISTIC_ROWS = ("fcfs_fastest", "nearest")
+REFERENCE = "rollout"
+
+
+def _summary(ev) -> dict:
+    """One evaluation's mean queue (after each decision), its time average and the mean
+    wait, each with the 95% CI over episodes."""
+    out = {"mean": ev.estimates["mean_queue"].mean,
+           "ci95": ev.estimates["mean_queue"].half_width}
+    for key in ("time_avg_queue", "mean_wait_s"):
+        if key in ev.estimates:
+            out[key] = {"mean": ev.estimates[key].mean, "ci95": ev.estimates[key].half_width}
+    return out
+
+
+def _policy_runs(dirs: list[str], configs, episodes: int, sample: bool) -> list[list[dict]]:
+    """Per trained run, per warehouse: its evaluation summary."""
     from wms_scheduler.evaluation import evaluate, resolve_policies
 
     per_run = []
     for d in dirs:
-        pols, _ = resolve_policies(d, configs, sample=True)
-        per_run.append([e.estimates["mean_queue"].mean
-                        for e in evaluate(configs, pols, episodes=episodes)])
+        pols, _ = resolve_policies(d, configs, sample=sample)
+        per_run.append([_summary(e) for e in evaluate(configs, pols, episodes=episodes)])
     return per_run
 
 
-def _evaluate_modes(jobs: list[dict], configs, plan: Plan, modes=("fl", "dl")) -> dict:
-    out = {}
-    for mode in modes:
-        runs = _policy_queues([j["dir"] for j in jobs if j["mode"] == mode], configs,
-                              plan.eval_episodes)
-        out[mode] = {c.name: dict(zip(("mean", "ci95"), mean_ci([r[i] for r in runs])),
-                                  seeds=[r[i] for r in runs]) for i, c in enumerate(configs)}
+def _over_seeds(runs: list[list[dict]], i: int) -> dict:
+    """Mean over seeds +- 95% CI over seeds of warehouse i, for each measure."""
+    mean, half = mean_ci([r[i]["mean"] for r in runs])
+    out = {"mean": mean, "ci95": half, "seeds": [r[i]["mean"] for r in runs]}
+    for key in ("time_avg_queue", "mean_wait_s"):
+        if runs and key in runs[0][i]:
+            m, h = mean_ci([r[i][key]["mean"] for r in runs])
+            out[key] = {"mean": m, "ci95": h}
     return out
 
 
-def _evaluate_all(jobs: list[dict], configs, plan: Plan) -> dict:
+def _evaluate_modes(jobs: list[dict], configs, plan: Plan, modes=("fl", "dl")) -> dict:
+    """Each mode's policies sampling their actions (as trained) and, as "<mode>_greedy",
+    taking each robot's most probable action."""
+    out = {}
+    for mode in modes:
+        dirs = [j["dir"] for j in sorted(jobs, key=lambda j: j["seed"]) if j["mode"] == mode]
+        for key, sample in ((mode, True), (f"{mode}_greedy", False)):
+            runs = _policy_runs(dirs, configs, plan.eval_episodes, sample)
+            out[key] = {c.name: _over_seeds(runs, i) for i, c in enumerate(configs)}
+    return out
+
+
+def _evaluate_all(jobs: list[dict], configs, plan: Plan, reference: bool = False) -> dict:
     from wms_scheduler.evaluation import evaluate, resolve_policies
 
     out = _evaluate_modes(jobs, configs, plan)
-    for name in ("fcfs_fastest", "nearest"):
+    names = HEURISTIC_ROWS + ((REFERENCE,) if reference else ())
+    for name in names:
         pols, _ = resolve_policies(name, configs)
         ev = evaluate(configs, pols, episodes=plan.eval_episodes)
-        out[name] = {c.name: {"mean": e.estimates["mean_queue"].mean,
-                              "ci95": e.estimates["mean_queue"].half_width}
-                     for c, e in zip(configs, ev)}
+        out[name] = {c.name: _summary(e) for c, e in zip(configs, ev)}
+    return out
+
+
+def _quality(ev: dict, configs) -> dict:
+    """Issue 9's test: each trained policy's mean queue minus the best heuristic's, over
+    seeds (every seed is evaluated on the same episodes as the heuristics: paired), and
+    the share of the gap between the best heuristic and the rollout reference it closes."""
+    out = {}
+    for c in configs:
+        best = min(HEURISTIC_ROWS, key=lambda k: ev[k][c.name]["mean"])
+        b = ev[best][c.name]["mean"]
+        row = {"best_heuristic": best, "best_heuristic_mean": b}
+        ref = ev.get(REFERENCE, {}).get(c.name)
+        for key in ("fl", "fl_greedy", "dl", "dl_greedy"):
+            seeds = np.asarray(ev[key][c.name]["seeds"]) - b
+            mean, half = mean_ci(seeds)
+            row[key] = {"minus_best": {"mean": mean, "ci95": half},
+                        "no_worse": bool(mean - half <= 0) if half == half else None}
+            if ref is not None and b - ref["mean"] > 0:
+                row[key]["gap_closed"] = (b - ev[key][c.name]["mean"]) / (b - ref["mean"])
+        if ref is not None:
+            row["reference_minus_best"] = ref["mean"] - b
+        out[c.name] = row
     return out
 
 
@@ -266,10 +394,10 @@ def _ablation(jobs: list[dict], configs, plan: Plan) -> list[dict]:
     for om, mb in settings:
         mine = [j for j in jobs if j["mode"] == "fl" and (j["omega"], j["m_bar"]) == (om, mb)]
         mine = sorted(mine, key=lambda j: j["seed"])[:plan.ablation_seeds]
-        runs = _policy_queues([j["dir"] for j in mine], configs, plan.eval_episodes)
-        rows.append({"omega": om, "m_bar": mb, "seeds": len(mine), "queue": {
-            c.name: dict(zip(("mean", "ci95"), mean_ci([r[i] for r in runs])))
-            for i, c in enumerate(configs)}})
+        runs = _policy_runs([j["dir"] for j in mine], configs, plan.eval_episodes, True)
+        rows.append({"omega": om, "m_bar": mb, "seeds": len(mine),
+                     "episodes": min((j["episodes"] for j in mine), default=0),
+                     "queue": {c.name: _over_seeds(runs, i) for i, c in enumerate(configs)}})
     return rows
 
 

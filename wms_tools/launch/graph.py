@@ -22,6 +22,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -80,6 +81,9 @@ class LearnOptions:
     local_epochs: int = 1       # fl: Omega
     m_bar: int = 0              # fl: 0 = every warehouse
     keys_dir: Path | None = None
+    initial_model: Path | None = None
+    """a trained model's checkpoint every WMS (and in fl the fed_server's version 0)
+    starts from; None: new agents"""
 
 
 def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
@@ -105,6 +109,8 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
             wms |= {"policy": "ppo", "mode": "learn", "policy_seed": learn.seed,
                     "checkpoint": str(learn.out / f"warehouse_{m}" / "checkpoint.pt"),
                     "ppo.rollout_steps": learn.rollout_steps}
+            if learn.initial_model:   # an empty string is no ROS argument (`name:=`)
+                wms["initial_model"] = str(learn.initial_model)
         if mode == "fl":
             wms |= {"fed.enabled": True, "fed.keys_dir": str(learn.keys_dir or "")}
         with in_preset(path, m):   # the WMS reads every value the sim reads, and more
@@ -120,26 +126,30 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
 
 
 def fed_server_node(params: dict[int, dict], learn: LearnOptions) -> NodeSpec:
-    """The fed_server of a --mode fl graph. It passes no `network`, so the server builds the
-    default (mlp, Table I) initial model, whose shapes depend on the fleet size: this graph
-    federates warehouses of one fleet size only. A per_robot federation of mixed fleets
-    needs the server's network:=per_robot and the WMSs' ppo.network: per_robot (a graph
-    file), which this builder does not set."""
+    """The fed_server of a --mode fl graph, its initial model the WMSs' agent (the preset's
+    observation and ppo.network) or learn.initial_model. This graph federates warehouses of
+    one fleet size only, which the mlp network's shapes depend on; a per_robot federation
+    of mixed fleets needs a graph file."""
     fleets = {m: WarehouseConfig.from_params(p).n_robots for m, p in params.items()}
     if len(set(fleets.values())) != 1:
         raise ConfigError(f"--mode fl: fleets of {fleets} robots: this graph starts the "
                           "fed_server with the mlp network, whose weights depend on the "
                           "fleet size (per_robot federation needs a graph file)")
     observations = {p.get("observation", "paper") for p in params.values()}
-    if len(observations) != 1:
-        raise ConfigError(f"--mode fl: observations {sorted(observations)} differ")
+    networks = {p.get("ppo.network") for p in params.values()}
+    for what, values in (("observations", observations), ("ppo.network", networks)):
+        if len(values) != 1:
+            raise ConfigError(f"--mode fl: {what} {sorted(map(str, values))} differ")
+    network = networks.pop()   # None: the WMSs' default, which is the server's
     node = NodeSpec("fed_server", "fed_server", "/", None, {
         "warehouses": list(params), "n_robots": next(iter(fleets.values())),
         "observation": observations.pop(), "init_seed": learn.seed,
         "fed.seed": learn.seed, "fed.local_epochs": learn.local_epochs,
         "fed.m_bar": learn.m_bar or len(params),
         "checkpoint": str(learn.out / "fed_server.pt"),
-        "keys_dir": str(learn.keys_dir or "")})
+        "keys_dir": str(learn.keys_dir or ""),
+        **({"initial_model": str(learn.initial_model)} if learn.initial_model else {}),
+        **({"network": network} if network else {})})
     check_fed_server_params(node.parameters)
     return node
 
@@ -150,14 +160,16 @@ def fed_server_node(params: dict[int, dict], learn: LearnOptions) -> NodeSpec:
 # only when a preset's graph is built.
 def check_wms_params(params: dict, federated: bool) -> None:
     """What wms_scheduler/node.py checks at start-up: its warehouse, reward and policy
-    (a checkpoint to resume or act from is loaded). ConfigError."""
+    (a checkpoint to resume or act from, an initial model, are loaded). ConfigError."""
+    from wms_scheduler.federated import start_learner_from
     from wms_scheduler.policy_factory import POLICY_PARAMS, make_wms_policy
     from wms_scheduler.reward import RewardConfig
 
     cfg = WarehouseConfig.from_params(params)
     RewardConfig.from_params(params)
-    make_wms_policy({k: params.get(k, d) for k, d in POLICY_PARAMS.items()}, cfg,
-                    federated=federated)
+    wms = make_wms_policy({k: params.get(k, d) for k, d in POLICY_PARAMS.items()}, cfg,
+                          federated=federated)
+    start_learner_from(params.get("initial_model", ""), wms.learner, wms.resumed)
 
 
 def check_fed_server_params(params: dict) -> None:
@@ -194,8 +206,11 @@ def label(node: NodeSpec) -> str:
 
 class Supervisor:
     def __init__(self, nodes: list[NodeSpec], log_dir: Path, env: dict | None = None,
-                 grace_s: float = 1.0, stop_timeout_s: float = 10.0):
+                 grace_s: float = 1.0, stop_timeout_s: float = 10.0,
+                 on_tick: Callable[[], None] | None = None):
         self.nodes = nodes
+        self.on_tick = on_tick
+        """called every 0.1 s while the graph runs (a command's progress display)"""
         self.log_dir = log_dir
         self.env = env or dict(os.environ)
         self.grace_s = grace_s
@@ -234,6 +249,8 @@ class Supervisor:
                 if finishing and all(self.procs[k].poll() is not None for k in finishing):
                     time.sleep(self.grace_s)  # let the recorder take the last messages
                     break
+                if self.on_tick is not None:
+                    self.on_tick()
                 time.sleep(0.1)
             codes = self.stop()
             bad = {k: c for k, c in codes.items() if c not in (0, -signal.SIGINT)}
