@@ -99,3 +99,20 @@ def test_the_federated_model_is_exported_for_the_demo(quick):
     for cfg in load_preset("paper"):
         agent, observation = load_agent_for(path, cfg)   # fits every warehouse of the preset
         assert observation == "paper" and agent.config.network == "mlp"
+
+
+def test_report_only_rewrites_the_outputs_from_results_json(quick, tmp_path):
+    import shutil
+
+    from wms_tools.cli import reproduce as cmd
+
+    out, results = quick
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("models", "model"))
+    (copy / "RESULTS.md").unlink()
+    assert cmd.main(["--report-only", "--out", str(copy)]) == 0
+    again = json.loads((copy / "results.json").read_text())
+    assert again["quality"] == results["quality"] and again["report_commit"]
+    assert "--report-only" in (copy / "RESULTS.md").read_text()
+    assert cmd.main(["--report-only"]) == 2                    # needs --out
+    assert cmd.main(["--report-only", "--out", str(tmp_path / "none")]) == 2

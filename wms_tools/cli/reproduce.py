@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -42,10 +43,15 @@ def parser() -> argparse.ArgumentParser:
                    "DL (default 5000, the paper's budget; --quick 8)")
     p.add_argument("--preset", default="paper")
     p.add_argument("--out", type=Path, help="output directory (default runs/<UTC time>)")
+    p.add_argument("--report-only", action="store_true",
+                   help="train and evaluate nothing: rewrite --out's RESULTS.md and figures "
+                        "from its results.json with this code")
     return p
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.report_only:
+        return _report_only(args)
     plan = reproduce.QUICK if args.quick else reproduce.Plan()
     load_preset(args.preset)
     for key in ("seeds", "episodes"):
@@ -65,6 +71,19 @@ def _run(args: argparse.Namespace) -> int:
     write_outputs(results, out)
     print(f"wms reproduce: {out}/RESULTS.md, results.json, fig4-8 PNGs "
           f"({results['wall_s']:.0f} s)")
+    return 0
+
+
+def _report_only(args: argparse.Namespace) -> int:
+    if args.out is None:
+        raise ConfigError("--report-only: needs --out DIR, a finished run's directory")
+    path = args.out / "results.json"
+    try:
+        results = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"--report-only: {path}: {e}") from None
+    write_outputs(reproduce.rederive(results, results.get("preset", args.preset)), args.out)
+    print(f"wms reproduce: {args.out}/RESULTS.md, results.json, fig4-8 PNGs rewritten")
     return 0
 
 

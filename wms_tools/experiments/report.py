@@ -47,11 +47,18 @@ def write_outputs(results: dict, out: Path) -> None:
     (out / "RESULTS.md").write_text(markdown(results))
 
 
+def _compared(a: dict, b: dict) -> str:
+    if not (half_width(a) or half_width(b)):
+        return "one seed each: no interval"
+    return "intervals overlap" if _overlap(a, b) else "intervals apart"
+
+
 def _overlap(a: dict, b: dict) -> bool:
-    return abs(a["mean"] - b["mean"]) <= _h(a) + _h(b)
+    return abs(a["mean"] - b["mean"]) <= half_width(a) + half_width(b)
 
 
-def _h(x: dict) -> float:
+def half_width(x: dict) -> float:
+    """A {mean, ci95} entry's half-width, 0 where it has none (one seed: NaN)."""
     h = x.get("ci95")
     return 0.0 if h is None or h != h else h   # NaN (one seed): no interval
 
@@ -71,7 +78,7 @@ def verdict(results: dict) -> list[str]:
                     if q[key]["no_worse"]]
         lines.append(
             f"{name}: evaluation FL {_pm(fl)} vs DL {_pm(dl)} "
-            f"({'intervals overlap' if _overlap(fl, dl) else 'intervals apart'}); paired "
+            f"({_compared(fl, dl)}); paired "
             f"over seeds, end of training: {paired}"
             f"; best heuristic {best} {q['best_heuristic_mean']:.3f}: no worse than it: "
             f"{', '.join(no_worse) or 'none of the trained policies'}.")
@@ -90,8 +97,7 @@ def verdict(results: dict) -> list[str]:
     for name in mixed["fl"]:
         fl, dl = mixed["fl"][name], mixed["dl"][name]
         lines.append(f"Mixed fleets, {name}: per-robot FL {_pm(fl)} vs DL {_pm(dl)} "
-                     f"({'intervals overlap' if _overlap(fl, dl) else 'intervals apart'}); "
-                     f"nearest {_pm(mixed['nearest'][name])}.")
+                     f"({_compared(fl, dl)}); nearest {_pm(mixed['nearest'][name])}.")
     return lines
 
 
@@ -115,7 +121,7 @@ def _paired_section(results: dict) -> list[str]:
         cells = []
         for mode in ("fl", "dl"):
             t = ev[mode][name].get("time_avg_queue")
-            below = t is not None and t["mean"] + _h(t) < th[name]["eq7_lq"]
+            below = t is not None and t["mean"] + half_width(t) < th[name]["eq7_lq"]
             cells.append("-" if t is None else
                          f"{_pm(t)} ({'below' if below else 'not below'})")
         out.append(f"| {name} | {th[name]['eq7_lq']:.3f} | {cells[0]} | {cells[1]} |")
@@ -124,7 +130,7 @@ def _paired_section(results: dict) -> list[str]:
 
 def _reading(r: dict, q: dict) -> str:
     def side(x, better_high):
-        if _h(x) == 0 or abs(x["mean"]) <= _h(x):
+        if half_width(x) == 0 or abs(x["mean"]) <= half_width(x):
             return "no difference shown"
         return "FL better" if (x["mean"] > 0) == better_high else "DL better"
     return f"reward: {side(r, True)}; queue: {side(q, False)}"
@@ -138,7 +144,9 @@ def _quality_section(results: dict) -> list[str]:
            "Trained policy minus the best heuristic (after decision, the same held-out "
            "episodes), mean +- 95% CI over seeds; 'no worse' if the interval reaches 0 or "
            "below. Gap closed: (best heuristic - policy) / (best heuristic - rollout "
-           "reference); 1 = as good as the reference, 0 = the heuristic, < 0 worse.", "",
+           "reference); 1 = as good as the reference, 0 = the heuristic, < 0 worse; '-' "
+           "where the reference is not below the heuristic by more than its CI (no gap "
+           "to close).", "",
            "| warehouse | best heuristic | policy | minus best | no worse | gap closed |",
            "|---|---|---|---|---|---|"]
     for name in results["warehouses"]:
@@ -178,7 +186,10 @@ def markdown(results: dict) -> str:
            f"{plan['envs']} parallel copies x {plan['rollout_steps']} steps, profile "
            f"'{plan['profile']}'); FL with Omega = {plan['omega']}, M-bar = {plan['m_bar']}; "
            f"{tr.get('env_steps', 0) / 1e6:.0f}M env steps in all; training "
-           f"{results['train_wall_s']:.0f} s, all {results['wall_s']:.0f} s.", "",
+           f"{results['train_wall_s']:.0f} s, all {results['wall_s']:.0f} s."
+           + (f" Tables and figures rewritten from results.json by commit "
+              f"{results['report_commit']} (`./wms reproduce --report-only`)."
+              if results.get("report_commit") else ""), "",
            "Held-out episodes. Three measures: *after decision*, tasks waiting right after "
            "each slot's decision (eq 10's Q, what the reward sees); *time average*, tasks "
            "waiting averaged over time (what Little's law, eq 1, eq 7 and the CTMC describe: "

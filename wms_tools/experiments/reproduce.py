@@ -23,6 +23,7 @@ import numpy as np
 from sim_warehouse.config import load_preset
 from sim_warehouse.stats import mean_ci
 from sim_warehouse.theory import warehouse_analysis
+from wms_tools.experiments.report import half_width
 
 GRID = tuple(range(1, 7))   # lambda_I and lambda_O per minute, Figs 7-8
 
@@ -227,6 +228,16 @@ def _export_model(jobs: list[dict], path: Path) -> dict | None:
             "seed": fl[0]["seed"], "mode": "fl", "bytes": path.stat().st_size}
 
 
+def rederive(results: dict, preset: str) -> dict:
+    """A finished run's results with what is computed from its evaluation recomputed by
+    this code (the quality table), nothing trained or evaluated again; "report_commit"
+    says which code did it."""
+    results = dict(results)
+    results["quality"] = _quality(results["evaluation"], load_preset(preset))
+    results["report_commit"] = _commit()
+    return results
+
+
 def _commit() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -357,7 +368,9 @@ def _evaluate_all(jobs: list[dict], configs, plan: Plan, reference: bool = False
 def _quality(ev: dict, configs) -> dict:
     """Issue 9's test: each trained policy's mean queue minus the best heuristic's, over
     seeds (every seed is evaluated on the same episodes as the heuristics: paired), and
-    the share of the gap between the best heuristic and the rollout reference it closes."""
+    the share of the gap between the best heuristic and the rollout reference it closes
+    (only where the reference is below the heuristic by more than its CI: a share of a gap
+    within the noise means nothing)."""
     out = {}
     for c in configs:
         best = min(HEURISTIC_ROWS, key=lambda k: ev[k][c.name]["mean"])
@@ -369,10 +382,11 @@ def _quality(ev: dict, configs) -> dict:
             mean, half = mean_ci(seeds)
             row[key] = {"minus_best": {"mean": mean, "ci95": half},
                         "no_worse": bool(mean - half <= 0) if half == half else None}
-            if ref is not None and b - ref["mean"] > 0:
+            if ref is not None and b - ref["mean"] > half_width(ref):   # a gap the CI sees
                 row[key]["gap_closed"] = (b - ev[key][c.name]["mean"]) / (b - ref["mean"])
         if ref is not None:
             row["reference_minus_best"] = ref["mean"] - b
+            row["reference_below_best"] = bool(b - ref["mean"] > half_width(ref))
         out[c.name] = row
     return out
 
