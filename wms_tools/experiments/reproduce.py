@@ -214,16 +214,17 @@ def _export_model(jobs: list[dict], path: Path) -> dict | None:
     warehouse: arrays and JSON, no pickle) that `./wms demo` federates on from. After the
     last round every selected warehouse holds the global weights; warehouse 1's file also
     carries its observation statistics, which the weights were trained with."""
-    from wms_scheduler.trainer import WarehouseLearner, save_checkpoint
+    from wms_scheduler.trainer import load_agent, save_checkpoint
 
     fl = sorted((j for j in jobs if j["mode"] == "fl"), key=lambda j: j["seed"])
     if not fl:
         return None
     source = Path(fl[0]["dir"]) / "warehouse_1" / "checkpoint.pt"
-    learner = WarehouseLearner.load(source)
+    # the agent and what it was trained on; the environments' state (256 copies) stays
+    agent, state = load_agent(source)
     path.parent.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(path, {"agent": learner.agent.state_dict(),
-                           "observation": learner.env.observation, "config": learner.config})
+    save_checkpoint(path, {"agent": agent.state_dict(), "observation": state["observation"],
+                           "config": state["config"]})
     return {"file": path.name, "from": str(source.relative_to(path.parent.parent)),
             "seed": fl[0]["seed"], "mode": "fl", "bytes": path.stat().st_size}
 
@@ -303,6 +304,8 @@ def _paired(jobs: list[dict], configs, plan: Plan) -> dict:
     return out
 
 
+#: what every evaluation reports beside the after-decision mean queue
+EXTRA_MEASURES = ("time_avg_queue", "mean_wait_s")
 #: the heuristics every evaluation reports, and the non-learning reference
 HEURISTIC_ROWS = ("fcfs_fastest", "nearest")
 REFERENCE = "rollout"
@@ -313,7 +316,7 @@ def _summary(ev) -> dict:
     wait, each with the 95% CI over episodes."""
     out = {"mean": ev.estimates["mean_queue"].mean,
            "ci95": ev.estimates["mean_queue"].half_width}
-    for key in ("time_avg_queue", "mean_wait_s"):
+    for key in EXTRA_MEASURES:
         if key in ev.estimates:
             out[key] = {"mean": ev.estimates[key].mean, "ci95": ev.estimates[key].half_width}
     return out
@@ -334,7 +337,7 @@ def _over_seeds(runs: list[list[dict]], i: int) -> dict:
     """Mean over seeds +- 95% CI over seeds of warehouse i, for each measure."""
     mean, half = mean_ci([r[i]["mean"] for r in runs])
     out = {"mean": mean, "ci95": half, "seeds": [r[i]["mean"] for r in runs]}
-    for key in ("time_avg_queue", "mean_wait_s"):
+    for key in EXTRA_MEASURES:
         if runs and key in runs[0][i]:
             m, h = mean_ci([r[i][key]["mean"] for r in runs])
             out[key] = {"mean": m, "ci95": h}
