@@ -198,7 +198,8 @@ def test_ppo_section(quick):
     fast = p["runs"]["ours_fast"]
     assert fast["env_steps"] == p["runs"]["ours_batched"]["env_steps"]
     th = p["throughput"]
-    assert set(th["ours"]) == {"mlp_n8", "mlp_n1024", "per_robot_n8", "per_robot_n1024"}
+    assert set(th["ours"]) == {f"{name}_n{n}" for name in ("mlp", "per_robot", "per_robot_small")
+                               for n in (8, 1024)}
     assert set(th["peers"]) == {"sb3_maskable_n8", "sb3_maskable_n1024"}
     for name, r in th["ours"].items():
         assert r["env_steps"] == r["envs"] * r["rollout_steps"] * (1 if quick["quick"] else 3)
@@ -213,6 +214,10 @@ def test_ppo_section(quick):
     target = th["target"]
     assert target["env_steps_per_s_met"] == (target["env_steps_per_s"] >= 30_000)
     assert target["engine_met"] == (target["engine_slots_per_s"] >= 1_000_000)
+    small = th["per_robot_target"]
+    assert small["speed_met"] == (small["env_steps_per_s_of_mlp"] >= 0.7)
+    assert th["ours"]["per_robot_small_n1024"]["hidden"] == small["hidden"]
+    assert th["ours"]["per_robot_n1024"]["hidden"] == [128, 128, 128]
 
 
 def test_learning_verdict():
@@ -361,6 +366,33 @@ def test_bad_usage_exits_2():
     run = subprocess.run([str(ROOT / "wms"), "bench", "--replications", "1"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and "--replications" in run.stderr
+
+
+def test_the_per_robot_verdicts_are_ratios_within_the_run():
+    from wms_tools.bench.throughput import per_robot_targets
+
+    def run(steps_per_s, gflops, observation, hidden=(128, 128, 128)):
+        return {"env_steps_per_s": steps_per_s, "update_gflops_per_s": gflops,
+                "time_share": {"observation": observation}, "hidden": list(hidden),
+                "update_epochs": 2}
+
+    ours = {"mlp_n1024": run(10_000, 40.0, 0.02), "per_robot_n1024": run(1_500, 30.0, 0.01),
+            "per_robot_small_n1024": run(7_500, 9.0, 0.04, (32, 32))}
+    t = per_robot_targets(ours, ceiling=100.0)
+    assert t["hidden"] == [32, 32]
+    assert t["env_steps_per_s_of_mlp"] == 0.75 and t["speed_met"]
+    assert t["update_of_matmul_ceiling"] == 0.09 and not t["update_met"]
+    assert t["observation_share"] == 0.04 and t["observation_met"]
+    assert t["mlp_update_of_matmul_ceiling"] == 0.4 and t["mlp_keeps_speed_met"]
+    assert t["table_i_widths_env_steps_per_s_of_mlp"] == 0.15
+    # the same speeds on a machine twice as slow: the same verdicts
+    slow = {k: run(r["env_steps_per_s"] / 2, r["update_gflops_per_s"] / 2,
+                   r["time_share"]["observation"], r["hidden"]) for k, r in ours.items()}
+    assert per_robot_targets(slow, ceiling=50.0) == t
+    ours["per_robot_small_n1024"] = run(6_000, 9.0, 0.12, (32, 32))
+    ours["mlp_n1024"] = run(10_000, 30.0, 0.02)
+    t = per_robot_targets(ours, ceiling=100.0)
+    assert not t["speed_met"] and not t["observation_met"] and not t["mlp_keeps_speed_met"]
 
 
 def test_update_flops_are_three_forward_passes_of_the_table_i_network():

@@ -15,10 +15,10 @@ from fed_server.rounds import FedConfig, FedServerCore
 from fed_server.weights import Architecture
 from sim_warehouse.config import load_preset
 from sim_warehouse.engine import BatchEngine
-from wms_scheduler.evaluation import resolve_policies
 from wms_scheduler.policy_factory import POLICY_PARAMS, make_wms_policy
+from wms_scheduler.policy_spec import load_agent_for, resolve
 from wms_scheduler.ppo import PPOConfig
-from wms_scheduler.trainer import WarehouseLearner, load_agent_for
+from wms_scheduler.trainer import WarehouseLearner
 
 torch.set_num_threads(1)
 CFG = load_preset("paper")[0]
@@ -47,7 +47,7 @@ def _loaders(path):
             lambda: make_wms_policy({**LEARN, "checkpoint": str(path)}, CFG),
             lambda: load_agent_for(path, CFG),
             lambda: WarehouseLearner.load(path),
-            lambda: resolve_policies(str(path), [CFG]),
+            lambda: resolve(str(path), [CFG]),
             lambda: _fed_core().load(path)]
 
 

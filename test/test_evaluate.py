@@ -26,10 +26,10 @@ from wms_scheduler.evaluation import (
     METRICS,
     evaluate,
     evaluation_seed,
-    resolve_policies,
     rho_of,
 )
 from wms_scheduler.policies import fcfs_fastest, make_policy
+from wms_scheduler.policy_spec import resolve
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.runner import run_policy
 from wms_scheduler.trainer import WarehouseLearner, agent_policy, load_agent, train_seed
@@ -223,7 +223,7 @@ def test_checkpoint_round_trip_through_the_command(tmp_path, capsys):
     rc, out, _ = _cli(capsys, "--policy", str(tmp_path), "--warehouse", "1", "--episodes",
                       "3", "--seed", "1", "--json")
     assert rc == 0 and json.loads(out)["warehouses"][0]["mean_queue"] == w["mean_queue"]
-    pols, sources = resolve_policies(str(tmp_path), PAPER[:2])
+    pols, sources = resolve(str(tmp_path), PAPER[:2])
     assert [s.trained_on for s in sources] == ["warehouse_1", "warehouse_2"]
     assert pols[0] is not pols[1]
     rc, _, err = _cli(capsys, "--policy", str(tmp_path), "--episodes", "2")
@@ -235,12 +235,12 @@ def test_checkpoint_of_another_fleet_size_is_refused(tmp_path, capsys):
     ckpt = _checkpoint(tmp_path / "small.pt", small)
     rc, out, err = _cli(capsys, "--policy", str(ckpt), "--warehouse", "1", "--episodes", "2")
     assert rc == 2 and out == ""
-    assert err.count("\n") == 1 and "8 robots" in err and "10 robots" in err
+    assert err.count("\n") == 1 and "robots 8, not 10" in err and "small.pt" in err
 
 
 # Bad input, warnings, help --------------------------------------------------------------
 @pytest.mark.parametrize("argv, says", [
-    (["--policy", "fcfs"], "not a heuristic"),
+    (["--policy", "fcfs"], "'fcfs': unknown: not a heuristic"),
     (["--policy", "missing.pt"], "no such file"),
     (["--policy", "CORRUPT"], "unreadable"),
     (["--policy", "fcfs_fastest", "--rates", "a,b"], "--rates: 'a,b'"),

@@ -22,8 +22,9 @@ from graph_util import (
 
 from ros_adapters import qos
 from sim_warehouse.config import load_preset
+from wms_scheduler.policy_spec import load_agent_for
 from wms_scheduler.ppo import PPOConfig
-from wms_scheduler.trainer import WarehouseLearner, load_agent_for
+from wms_scheduler.trainer import WarehouseLearner
 
 CFG = load_preset("paper")[0]
 ROLLOUT = 32

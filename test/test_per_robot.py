@@ -25,8 +25,10 @@ from wms_scheduler.observation import (
 )
 from wms_scheduler.policies import random_policy
 from wms_scheduler.ppo import PPO, PPOConfig
-from wms_scheduler.trainer import WarehouseLearner, load_agent
+from wms_scheduler.trainer import PROFILES, WarehouseLearner, load_agent
 from wms_tools.cli import train as cmd_train
+
+PER_ROBOT = PROFILES["per_robot"]   # the widths and epochs we recommend
 
 torch.set_num_threads(1)
 MIXED = load_preset("mixed_fleets")
@@ -123,6 +125,74 @@ def test_one_agent_acts_on_any_fleet_size_and_its_weights_load_across_fleets():
         six.act(obs, mask[:, :-1])
 
 
+def test_the_recommended_widths_act_on_any_fleet_with_one_architecture():
+    """The per_robot profile, what the bench measures as per_robot_small: no tensor's
+    shape depends on K, so agents made for 1, 6 and 14 robots average their weights, and
+    after loading the same weights they give the same logits on the same fleet."""
+    ppo = dataclasses.replace(SMALL, hidden=PER_ROBOT.hidden,
+                              update_epochs=PER_ROBOT.update_epochs)
+    agents = {k: PPO(observation_size("per_robot", k), [3] * k, ppo) for k in (1, 6, 14)}
+    assert len({agent_architecture(a) for a in agents.values()}) == 1
+    assert f"h={'x'.join(map(str, PER_ROBOT.hidden))}" in agents[1].architecture_id
+    env = _busy_env(MIXED[2], 4, seed=6, slots=10)
+    obs, mask = encode("per_robot", env.view, env.engine.layout), action_mask(env.view)
+    load_weights(agents[1], agent_weights(agents[14]))
+    with torch.no_grad():
+        for agent in agents.values():
+            assert agent.fits(obs.shape[1], 14)
+            assert agent.act(obs, mask, learn=False).shape == (4, 14)
+        x = agents[14]._obs(obs, learn=False)   # the same (fresh) normaliser in both
+        np.testing.assert_allclose(agents[1].net.logits(x).numpy(),
+                                   agents[14].net.logits(x).numpy(), atol=1e-5)
+        np.testing.assert_allclose(agents[1].net.value(x).numpy(),
+                                   agents[14].net.value(x).numpy(), atol=1e-5)
+
+
+def _reference(net, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Logits and value of a per_robot network written out plainly from its docstring:
+    [global, robot k] concatenated into the embedding, torch.tanh, mean and max over
+    robots, the heads on the concatenations."""
+    def pooled(m, per_robot_out):
+        g = obs[:, :G]
+        robots = obs[:, G:].reshape(len(obs), -1, F)
+        k = robots.shape[1]
+        e = torch.tanh(m.embed(torch.cat([g[:, None].expand(-1, k, -1), robots], -1)))
+        mean, top = e.mean(1), e.amax(1)
+        if per_robot_out:
+            x = torch.cat([e, mean[:, None].expand(-1, k, -1), top[:, None].expand(-1, k, -1)], -1)
+        else:
+            x = torch.cat([g, mean, top], -1)
+        for layer in m.head:
+            x = layer(x) if isinstance(layer, torch.nn.Linear) else torch.tanh(x)
+        return x
+
+    return pooled(net.policy, True), pooled(net.value, False)
+
+
+@pytest.mark.parametrize("hidden", [PER_ROBOT.hidden, (16, 8, 8)])
+def test_the_network_computes_what_its_docstring_says_on_any_fleet(hidden):
+    """The per-robot split of the first layers and the sigmoid-based tanh give the plain
+    network's outputs and gradients (to 1e-5), for 1, 6 and 14 robots."""
+    agent = PPO(G + F * 6, [3] * 6, dataclasses.replace(SMALL, hidden=hidden))
+    gen = torch.Generator().manual_seed(8)
+    with torch.no_grad():   # random weights of a trained net's scale: units rarely saturate
+        for p in agent.net.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) / np.sqrt(p.shape[-1]))
+    for k in (1, 6, 14):
+        obs = torch.randn(5, G + F * k, generator=gen)   # normalised observations
+        logits, value = agent.net.logits(obs), agent.net.value(obs)
+        ref_logits, ref_value = _reference(agent.net, obs)
+        assert logits.shape == (5, k, 3) and value.shape == (5, 1)
+        np.testing.assert_allclose(logits.detach(), ref_logits.detach(), atol=1e-5)
+        np.testing.assert_allclose(value.detach(), ref_value.detach(), atol=1e-5)
+        params = list(agent.net.parameters())
+        got = torch.autograd.grad((logits ** 2).sum() + value.sum(), params)
+        want = torch.autograd.grad((ref_logits ** 2).sum() + ref_value.sum(), params)
+        for a, b in zip(got, want):   # to 1e-5 of the largest: float32 sums in other orders
+            np.testing.assert_allclose(a, b, atol=1e-5 * float(b.abs().max()))
+    assert logits.std(1).min() > 0.01   # the robots' logits differ: the checks can fail
+
+
 def _scrambled_agent() -> PPO:
     """A per-robot agent with large random weights, so robots' logits clearly differ."""
     agent = PPO(G + F * 10, [3] * 10, SMALL)
@@ -205,9 +275,16 @@ def test_the_train_command_takes_the_network_and_refuses_a_fleet_sized_observati
     ppo = cmd_train.ppo_config(args)
     assert ppo.network == "per_robot" and ppo.hidden == (64, 32)
     assert cmd_train.ppo_config(cmd_train.parser().parse_args([])).network == "mlp"
+    # the per_robot network brings its profile, observation and warm start
+    args = cmd_train.parser().parse_args(["--network", "per_robot"])
+    ppo = cmd_train.ppo_config(args)
+    assert (ppo.hidden, ppo.update_epochs) == ((64, 64), 2)
+    assert (args.profile, args.observation, args.warm_start) == ("per_robot", "per_robot",
+                                                                "nearest")
+    bad = ["--network", "per_robot", "--observation", "paper"]
     with pytest.raises(ValueError, match="--observation per_robot"):
-        cmd_train.ppo_config(cmd_train.parser().parse_args(["--network", "per_robot"]))
-    assert cmd_train.main(["--network", "per_robot", "--preset", "mixed_fleets"]) == 2
+        cmd_train.ppo_config(cmd_train.parser().parse_args(bad))
+    assert cmd_train.main([*bad, "--preset", "mixed_fleets"]) == 2
 
 
 def _wasted(cfg: WarehouseConfig, act, slots: int = 100, seed: int = 7) -> float:

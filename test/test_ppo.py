@@ -13,8 +13,9 @@ from gymnasium.utils.env_checker import check_env
 from sim_warehouse.config import load_preset
 from sim_warehouse.engine import BatchEngine
 from wms_scheduler.env import GymVecEnv, WarehouseEnv, WarehouseVecEnv
+from wms_scheduler.policy_spec import load_agent_for
 from wms_scheduler.ppo import PPO, PPOConfig
-from wms_scheduler.trainer import WarehouseLearner, load_agent_for, save_checkpoint
+from wms_scheduler.trainer import WarehouseLearner, save_checkpoint
 
 torch.set_num_threads(1)
 PAPER = load_preset("paper")

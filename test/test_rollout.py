@@ -13,9 +13,10 @@ from sim_warehouse.kinds import IDLE, RETRIEVAL, STORAGE
 from sim_warehouse.stats import mean_ci
 from sim_warehouse.view import action_mask
 from sim_warehouse.world import SimWorld
-from wms_scheduler.evaluation import evaluate, resolve_policies
+from wms_scheduler.evaluation import evaluate, evaluation_seed
 from wms_scheduler.policies import nearest
 from wms_scheduler.policy_factory import POLICY_PARAMS, make_wms_policy
+from wms_scheduler.policy_spec import resolve
 from wms_scheduler.reward import RewardConfig
 from wms_scheduler.rollout import Rollout, idle_slowest
 from wms_scheduler.scheduler import Scheduler
@@ -78,7 +79,7 @@ def test_rollout_is_reproducible_from_its_seed():
 
 
 def test_rollout_by_name_in_evaluate_and_in_the_wms_node():
-    pols, sources = resolve_policies("rollout", load_preset("paper"))
+    pols, sources = resolve("rollout", load_preset("paper"))
     assert all(isinstance(p, Rollout) for p in pols) and len({id(p) for p in pols}) == 3
     assert sources[0].kind == "reference"
     # the node's loop without ROS: report -> decision (view from the queue mirror) -> step
@@ -99,7 +100,7 @@ def test_rollout_no_worse_than_nearest_and_better_than_fcfs_fastest_at_heavy_loa
     configs, episodes = [load_preset("paper_heavy")[1]], 15     # rho 0.883
     queue = {}
     for name in ("rollout", "nearest", "fcfs_fastest"):
-        pols, _ = resolve_policies(name, configs)
+        pols, _ = resolve(name, configs, seed=evaluation_seed(0))
         (res,) = evaluate(configs, pols, episodes=episodes, seed=0)
         queue[name] = res.samples["mean_queue"]
     mean, half = mean_ci(queue["rollout"] - queue["nearest"], 0.95)

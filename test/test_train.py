@@ -9,7 +9,7 @@ import subprocess
 import pytest
 
 from sim_warehouse.config import load_preset
-from wms_scheduler.trainer import load_agent_for
+from wms_scheduler.policy_spec import load_agent_for
 from wms_tools.cli import train as cmd_train
 from wms_tools.launch import workspace
 

@@ -8,10 +8,14 @@
     networks        the actor-critic networks by name: mlp (Table I), per_robot (any fleet)
     normalize       RunningMeanStd, BlockNormalizer: observation and return statistics
     env             WarehouseVecEnv (batched, for training), the Gymnasium WarehouseEnv
-    trainer         WarehouseLearner (DL), OnlineLearner, checkpoints, agent_policy
+    trainer         WarehouseLearner (DL), OnlineLearner, checkpoints, checkpoint_path, agent_policy
+    training        train: the one training driver (DL or FL, warm start, resume, files)
+    imitation       the warm start: imitating a heuristic before PPO (DAgger)
+    acting          how a trained agent acts when deployed (deployed, most_probable, sample)
     checkpoint      a nested state (tensors, arrays, JSON values) as one state file
     federated       FederatedTrainer: FL rounds (Alg. 2) in-process, the server's version 0
     agent_weights   which of an agent's tensors travel in the federation, and loading them
+    policy_spec     resolve: a policy from a name, a checkpoint or a run directory; the fit check
     policy_factory  the node's policy from its parameters (heuristic, act, learn, resume)
     evaluation      evaluate: per-episode statistics with CIs on held-out seeds; rho_of
     runner          run_policy: a policy on the batched engine, no ROS

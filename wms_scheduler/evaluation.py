@@ -31,7 +31,6 @@ No ROS, no argparse; ``wms_tools.cli.evaluate`` is the command line around it.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -41,12 +40,10 @@ from sim_warehouse.stats import mean_ci
 from sim_warehouse.theory import service_means_s
 from sim_warehouse.view import SlotView
 
-from .observation import observation_size
-from .policies import HEURISTICS, REFERENCES, Policy, make_policy
+from .policies import Policy
 from .reward import RewardConfig
-from .rollout import reference_policy
 from .runner import run_policy
-from .trainer import EVAL_SEED_BASE, agent_policy, load_agent
+from .trainer import EVAL_SEED_BASE
 
 _GROUPS_PER_SEED = 1000  # engines one evaluation may use before its seeds reach the next seed's
 
@@ -190,72 +187,3 @@ def evaluate(configs: Sequence[WarehouseConfig], policies: Policy | Sequence[Pol
             results[i] = Evaluation(configs[i], episodes, summary.slots, engine_seed,
                                     rho_of(configs[i]), estimates, samples)
     return [results[i] for i in range(len(configs))]
-
-
-# Policies by name --------------------------------------------------------------------
-class PolicySource(NamedTuple):
-    """Where a configuration's policy came from."""
-
-    kind: str                 # "heuristic" or "checkpoint"
-    name: str                 # the heuristic's name or the checkpoint's path
-    trained_on: str | None    # the checkpoint's warehouse (WarehouseConfig.name)
-
-
-def resolve_policies(spec: str, configs: Sequence[WarehouseConfig], seed: int = 0,
-                     sample: bool = False) -> tuple[list[Policy], list[PolicySource]]:
-    """A policy for every configuration from one name:
-
-    * a heuristic of :data:`~wms_scheduler.policies.HEURISTICS` (random ones seeded from
-      `seed`, above the training seeds);
-    * a reference of :data:`~wms_scheduler.policies.REFERENCES` (``rollout``), one policy
-      per configuration, seeded from `seed`;
-    * a checkpoint file (``checkpoint.pt`` of ``./wms train``): its agent, acting
-      deterministically (each robot's most probable action) or, with `sample`, drawing
-      from the policy (the stochastic policy PPO trains), for every configuration;
-    * a run directory of ``./wms train``: each warehouse its own
-      ``<dir>/warehouse_<m>/checkpoint.pt``.
-    A checkpoint must fit the warehouse's fleet size (the observation and the action have
-    one entry per robot). ValueError with a one-line reason otherwise.
-    """
-    configs = list(configs)
-    if spec in HEURISTICS:
-        per_layout: dict[object, Policy] = {}   # one object per layout: one call per slot
-        for c in configs:
-            if c.layout not in per_layout:
-                per_layout[c.layout] = make_policy(spec, c.layout, evaluation_seed(seed))
-        source = PolicySource("heuristic", spec, None)
-        return [per_layout[c.layout] for c in configs], [source] * len(configs)
-    if spec in REFERENCES:    # rollout simulates its warehouse: one policy per configuration
-        refs: list[Policy] = [reference_policy(spec, c, evaluation_seed(seed) + i)
-                              for i, c in enumerate(configs)]
-        return refs, [PolicySource("reference", spec, None)] * len(configs)
-    path = Path(spec)
-    if path.is_dir():
-        files = [path / c.name / "checkpoint.pt" for c in configs]
-    elif path.exists() or path.suffix == ".pt" or "/" in spec:
-        files = [path] * len(configs)
-    else:
-        raise ConfigError(f"policy: {spec!r}: not a heuristic (known: {', '.join(HEURISTICS)}) "
-                          "nor a checkpoint file or run directory")
-    states: dict[Path, tuple] = {}            # file -> (agent, checkpoint state)
-    made: dict[tuple, Policy] = {}            # one object per (file, layout): one forward
-    pols, sources = [], []
-    for cfg, f in zip(configs, files):
-        if f not in states:
-            states[f] = load_agent(f)
-        agent, state = states[f]
-        observation = state.get("observation", "paper")
-        trained = state.get("config")
-        trained_on = trained.name if isinstance(trained, WarehouseConfig) else None
-        need = observation_size(observation, cfg.n_robots)
-        if not agent.fits(need, cfg.n_robots):
-            raise ConfigError(
-                f"checkpoint {str(f)!r}: trained on {trained_on or '?'} with "
-                f"{len(agent.nvec)} robots (observation {observation!r}, {agent.obs_dim} "
-                f"inputs); {cfg.name} has {cfg.n_robots} robots ({need} inputs)")
-        if (f, cfg.layout) not in made:
-            made[f, cfg.layout] = agent_policy(agent, observation, cfg.layout,
-                                               deterministic=not sample)
-        pols.append(made[f, cfg.layout])
-        sources.append(PolicySource("checkpoint", str(f), trained_on))
-    return pols, sources

@@ -22,7 +22,7 @@ over ROS every update is signed.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -35,8 +35,9 @@ from sim_warehouse.kinds import N_ACTIONS
 
 from .agent_weights import agent_architecture, agent_update, agent_weights, load_weights
 from .observation import observation_size
+from .policy_spec import check_fits
 from .ppo import PPO, PPOConfig
-from .trainer import OnlineLearner, WarehouseLearner, load_agent
+from .trainer import OnlineLearner, WarehouseLearner, checkpoint_path, load_agent
 
 
 def initial_weights(template: PPO, init_seed: int) -> dict[str, np.ndarray]:
@@ -70,6 +71,7 @@ def server_initial_model(params: Mapping) -> tuple[Architecture, dict[str, np.nd
         raise ConfigError(str(e)) from None
     template = PPO(obs_dim, [N_ACTIONS] * p["n_robots"], config)
     if p["initial_model"]:
+        template = shaped_like_model(template, p["initial_model"])
         model = load_initial_model(p["initial_model"], template, p["observation"])
         return agent_architecture(template), agent_weights(model)
     return agent_architecture(template), initial_weights(template, p["init_seed"])
@@ -77,26 +79,32 @@ def server_initial_model(params: Mapping) -> tuple[Architecture, dict[str, np.nd
 
 def load_initial_model(path: str | Path, agent: PPO, observation: str) -> PPO:
     """The agent of checkpoint ``path`` (the safe loader: nothing unpickled), checked to
-    fit ``agent``, which reads ``observation``: ConfigError of one line naming the file
-    and what differs (network, observation, fleet size, hidden layers), so a model of
-    another preset is refused before any node starts."""
-    where = f"initial_model: {str(path)!r}"
+    fit ``agent``, which reads ``observation`` (wms_scheduler.policy_spec.check_fits: its
+    fleet, observation, network and hidden layers): ConfigError of one line naming the
+    file and what differs, so a model of another preset is refused before any node starts."""
     try:
         model, state = load_agent(path)
+        check_fits(path, model, state, f"the agent {agent.architecture_id}", len(agent.nvec),
+                   observation=observation, agent=agent)
     except ValueError as e:
         raise ConfigError(f"initial_model: {e}") from None
-    if agent_architecture(model) == agent_architecture(agent):
-        return model
-    theirs, ours = model.config, agent.config
-    differ = [f"{what} {a}, not {b}" for what, a, b in (
-        ("network", theirs.network, ours.network),
-        ("observation", state.get("observation", "paper"), observation),
-        ("robots", len(model.nvec), len(agent.nvec)),   # per_robot: any fleet fits
-        ("hidden layers", list(theirs.hidden), list(ours.hidden)))
-        if a != b and not (what == "robots" and ours.network == "per_robot")]
-    raise ConfigError(f"{where}: does not fit the agent: "
-                      f"{'; '.join(differ) or f'architecture {model.architecture_id}'} "
-                      f"(the agent: {agent.architecture_id})")
+    return model
+
+
+def shaped_like_model(agent: PPO, path: str | Path) -> PPO:
+    """`agent`, or a new agent of its configuration with the hidden layers of the model in
+    `path` where they differ: a trained model decides its network's widths (the per-robot
+    profile's are not Table I's), the node's ppo.* parameters how it learns on. An
+    unreadable file is left to load_initial_model's one-line refusal."""
+    try:
+        model, _ = load_agent(path)
+    except ValueError:
+        return agent
+    if (model.config.hidden == agent.config.hidden
+            or model.config.network != agent.config.network):
+        return agent
+    config = dataclasses.replace(agent.config, hidden=model.config.hidden)
+    return PPO(agent.obs_dim, agent.nvec, config)
 
 
 def start_from(agent: PPO, model: PPO) -> None:
@@ -119,12 +127,20 @@ def start_learner_from(path: str, learner: OnlineLearner | None, resumed: bool) 
         raise ConfigError(f"initial_model: {path!r}: needs policy:=ppo mode:=learn "
                           "(mode:=act acts from `checkpoint`)")
     if not resumed:
+        learner.agent = shaped_like_model(learner.agent, path)
         start_from(learner.agent, load_initial_model(path, learner.agent, learner.observation))
     return not resumed
 
 
 class FederatedTrainer:
-    def __init__(self, learners: list[WarehouseLearner], config: FedConfig, init_seed: int):
+    """The rounds of FedAvg over in-process learners.
+
+    initial: the global model's version 0 (default: initial_weights of init_seed), loaded
+    into every learner; with ``resumed`` the learners keep their weights (their
+    checkpoints') and the server's state comes from load_server."""
+
+    def __init__(self, learners: list[WarehouseLearner], config: FedConfig, init_seed: int,
+                 initial: dict[str, np.ndarray] | None = None, resumed: bool = False):
         self.learners = {ln.config.warehouse_id: ln for ln in learners}
         arch = agent_architecture(learners[0].agent)
         for ln in learners:
@@ -133,14 +149,18 @@ class FederatedTrainer:
                                  f"from {arch.id}: warehouses federate only with one "
                                  "architecture (same network, observation and hidden sizes; "
                                  "the mlp network also the same fleet size)")
-        init = initial_weights(learners[0].agent, init_seed)
+        init = initial_weights(learners[0].agent, init_seed) if initial is None else initial
         self.core = FedServerCore(self.learners, arch, config, initial_weights=init)
         self.rounds = {m: ClientRounds(m) for m in self.learners}
-        for ln in learners:
-            load_weights(ln.agent, init)
+        if not resumed:
+            for ln in learners:
+                load_weights(ln.agent, init)
 
-    def round(self) -> RoundResult:
-        """One synchronous round: local epochs everywhere, aggregate, load."""
+    def round(self, local: Callable[[WarehouseLearner], object] | None = None) -> RoundResult:
+        """One synchronous round: local epochs everywhere, aggregate, load. local: one
+        local epoch of a learner (default its PPO update, rollout_and_update; the warm
+        start passes an imitation epoch, after which the server averages just the same)."""
+        local = local or WarehouseLearner.rollout_and_update
         ann = self.core.start_round(0.0)
         for m, ln in self.learners.items():
             rounds = self.rounds[m]
@@ -148,7 +168,7 @@ class FederatedTrainer:
             steps = ln.agent.steps
             sync = None
             while sync is None:  # Omega local epochs
-                ln.rollout_and_update()
+                local(ln)
                 sync = rounds.epoch_done()
             if sync.selected:
                 update = agent_update(ln.agent, m, sync.round, ln.agent.steps - steps, None)
@@ -166,7 +186,7 @@ class FederatedTrainer:
 
     def save(self, out: Path) -> None:
         for ln in self.learners.values():
-            ln.save(out / ln.config.name / "checkpoint.pt")
+            ln.save(checkpoint_path(out, ln.config))
         self.core.save(out / "fed_server.pt")
 
     def load_server(self, out: Path) -> None:

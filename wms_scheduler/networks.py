@@ -13,6 +13,10 @@ summary of the fleet, the value from the global values and the pooled summary. N
 depends on K, so one model acts on any fleet size and warehouses of different fleets can
 average their weights (FedAvg).
 
+Both compute tanh as 2 sigmoid(2x) - 1 (_TanhFn: the same values within 2e-7, faster on
+CPU). The widths and epochs we recommend for "per_robot" are a profile's
+(wms_scheduler.trainer.PROFILES["per_robot"]).
+
 Masking as sb3-contrib's MaskablePPO: a forbidden choice gets a logit of -1e9. A robot
 that is busy has only "idle" allowed, so its log-probability is 0 and its entropy 0:
 log-probs and entropy sum over the robots that can act.
@@ -29,10 +33,39 @@ from torch import nn
 from .normalize import BlockNormalizer, RunningMeanStd
 
 
+class _TanhFn(torch.autograd.Function):
+    """tanh(x) computed as 2 sigmoid(2x) - 1: the same function (within 2e-7 in float32),
+    with tanh's own backward, 1 - tanh^2. torch's CPU tanh costs about three sigmoids, and
+    the tanh layers are a quarter of a per-robot update (measured: the whole training
+    step 16% faster for per_robot 32x32, 10% for the Table I MLP)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        y = torch.sigmoid(x * 2).mul_(2).sub_(1)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(grad, y)
+
+
+def tanh(x: torch.Tensor) -> torch.Tensor:
+    return cast(torch.Tensor, _TanhFn.apply(x))
+
+
+class Tanh(nn.Module):
+    """nn.Tanh by _TanhFn (no parameters: the state dict is nn.Tanh's)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return tanh(x)
+
+
 def _mlp(sizes: list[int], out: int, out_gain: float) -> nn.Sequential:
     layers: list[nn.Module] = []
     for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [_init(nn.Linear(a, b), np.sqrt(2)), nn.Tanh()]
+        layers += [_init(nn.Linear(a, b), np.sqrt(2)), Tanh()]
     layers.append(_init(nn.Linear(sizes[-1], out), out_gain))
     return nn.Sequential(*layers)
 
@@ -171,7 +204,7 @@ class _PooledRobots(nn.Module):
         # (the same weights and outputs as concatenating; K times less of the arithmetic)
         w, ng = self.embed.weight, self.n_global
         per_sample = nn.functional.linear(g, w[:, :ng], self.embed.bias).unsqueeze(1)
-        e = torch.tanh(nn.functional.linear(robots, w[:, ng:]) + per_sample)
+        e = tanh(nn.functional.linear(robots, w[:, ng:]) + per_sample)
         mean, top = e.mean(1), e.amax(1)
         if self.per_robot_out:
             first, h = cast(nn.Linear, self.head[0]), e.shape[-1]

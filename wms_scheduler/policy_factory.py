@@ -20,10 +20,10 @@ from sim_warehouse.config import ConfigError, WarehouseConfig
 from sim_warehouse.kinds import N_ACTIONS
 
 from .observation import observation_size
-from .policies import HEURISTICS, REFERENCES, Policy, make_policy
+from .policies import HEURISTICS, REFERENCES, Policy
+from .policy_spec import load_agent_for, resolve
 from .ppo import PPO, PPOConfig
-from .rollout import reference_policy
-from .trainer import OnlineLearner, agent_policy, load_agent_for
+from .trainer import OnlineLearner
 
 MODES = ("act", "learn")
 #: the PPOConfig fields a node sets as `ppo.<field>` (hidden is Table I's; the seed is policy_seed)
@@ -55,14 +55,26 @@ def policy_seed(p: dict, cfg: WarehouseConfig) -> int:
 
 
 def named_policy(name: str, cfg: WarehouseConfig, seed: int) -> Policy:
-    """A heuristic or a reference (rollout, which needs the whole configuration) by name;
-    ValueError naming all of them otherwise."""
-    if name in REFERENCES:
-        return reference_policy(name, cfg, seed)
-    if name not in HEURISTICS:
+    """A heuristic or a reference (rollout) by name, through the one resolver; the
+    `policy` parameter names no files (a checkpoint is `checkpoint`'s): ValueError naming
+    all the names otherwise."""
+    if name not in HEURISTICS + REFERENCES:
         raise ValueError(f"policy: {name!r}: unknown (known: "
                          f"{', '.join(HEURISTICS + REFERENCES)})")
-    return make_policy(name, cfg.layout, seed)
+    (policy,), _ = resolve(name, [cfg], seed=seed)
+    return policy
+
+
+def checkpoint_policy(path: str, cfg: WarehouseConfig) -> Policy:
+    """Mode act: the checkpoint's agent acting as deployed (wms_scheduler.acting), through
+    the one resolver; ConfigError of one line naming a bad file or a misfit."""
+    if not path:
+        raise ConfigError("checkpoint: '': mode:=act needs a checkpoint file")
+    try:
+        (policy,), _ = resolve(Path(path), [cfg], acting="deployed")
+    except ValueError as e:
+        raise ConfigError(f"checkpoint: {e}") from None
+    return policy
 
 
 def make_wms_policy(p: dict, cfg: WarehouseConfig, *, federated: bool = False,
@@ -85,14 +97,14 @@ def make_wms_policy(p: dict, cfg: WarehouseConfig, *, federated: bool = False,
     if federated and p["mode"] != "learn":
         raise ConfigError("fed.enabled: true needs mode:=learn (a federated WMS trains)")
     path = p["checkpoint"]
-    resumed = p["mode"] == "learn" and bool(path) and Path(path).exists()
-    if p["mode"] == "act" or resumed:
+    if p["mode"] == "act":
+        return WmsPolicy(checkpoint_policy(path, cfg), None, False)
+    resumed = bool(path) and Path(path).exists()
+    if resumed:
         try:
             agent, observation = load_agent_for(path, cfg)
         except ValueError as e:
             raise ConfigError(f"checkpoint: {e}") from None
-        if p["mode"] == "act":
-            return WmsPolicy(agent_policy(agent, observation, cfg.layout), None, False)
     else:
         try:
             config = PPOConfig(seed=policy_seed(p, cfg),
@@ -128,9 +140,5 @@ def runtime_policy(changes: dict, p: dict, cfg: WarehouseConfig) -> Policy | Non
                                   "mode:=act only")
             if not isinstance(value, str):
                 raise ConfigError(f"checkpoint: {value!r}: expected a file name")
-            try:
-                agent, observation = load_agent_for(value, cfg)
-            except ValueError as e:
-                raise ConfigError(str(e)) from None
-            policy = agent_policy(agent, observation, cfg.layout)
+            policy = checkpoint_policy(value, cfg)
     return policy

@@ -133,8 +133,9 @@ class PPOConfig:
 
 
 @dataclass
-class Rollout:
-    """One list entry per step, each over the N environments."""
+class RolloutBuffer:
+    """The steps collected for the next update: one list entry per step, each over the N
+    environments."""
 
     obs: list = field(default_factory=list)
     """normalised observations (N, D)"""
@@ -154,6 +155,22 @@ class Rollout:
 
     def __len__(self) -> int:
         return len(self.reward)
+
+
+def gae(reward: torch.Tensor, value: torch.Tensor, done: torch.Tensor,
+        next_value: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
+    """Generalised advantage estimates (steps, N) of a rollout; next_value bootstraps
+    its last step, done (1.0 where an episode ended at the step) cuts the sums."""
+    steps = len(reward)
+    adv = torch.zeros_like(reward)
+    last = torch.zeros_like(next_value)
+    for t in reversed(range(steps)):
+        nxt = next_value if t == steps - 1 else value[t + 1]
+        live = 1.0 - done[t]
+        delta = reward[t] + gamma * nxt * live - value[t]
+        last = delta + gamma * lam * live * last
+        adv[t] = last
+    return adv
 
 
 class PPO:
@@ -176,7 +193,7 @@ class PPO:
         self.returns: np.ndarray | None = None   # running discounted return per environment
         self.sample_gen = torch.Generator().manual_seed(c.seed + 1)
         self.shuffle_rng = np.random.default_rng(c.seed + 2)
-        self.rollout = Rollout()
+        self.rollout = RolloutBuffer()
         self.updates = 0
         self.steps = 0
         self.total_updates: int | None = None
@@ -228,6 +245,12 @@ class PPO:
             self._pending = (x, m, action, logp, self.net.value(x).squeeze(-1))
         return action.numpy()
 
+    @torch.no_grad()
+    def log_probs(self, obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Masked log-probabilities (N, dims, width) of the policy, without learning."""
+        x = self._obs(obs, learn=False)
+        return self.net.dist(x, torch.as_tensor(np.asarray(mask, bool))).numpy()
+
     def record(self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
                final_obs: np.ndarray | None = None) -> None:
         """The outcome of the last act(), kept for update(): the raw reward, the running
@@ -240,14 +263,7 @@ class PPO:
         truncated = np.asarray(truncated, bool) & ~np.asarray(terminated, bool)
         ended = np.asarray(terminated, bool) | truncated
         reward = np.array(reward, np.float64)   # a copy: the caller may reuse its array
-        return_std: float | np.ndarray = 1.0
-        if self.config.norm_reward:
-            if self.returns is None:
-                self.returns = np.zeros(len(reward))
-            self.returns = self.returns * self.config.gamma + reward
-            self.return_rms.update(self.returns)
-            self.returns[ended] = 0.0
-            return_std = np.sqrt(self.return_rms.var + 1e-8)
+        return_std = self.track_return(reward, ended)
         # V(final obs) now, while the observation statistics are this step's
         time_limit = torch.as_tensor(truncated if final_obs is not None
                                      else np.zeros(len(reward), bool))
@@ -265,6 +281,18 @@ class PPO:
             lst.append(v)
         self.steps += len(reward)
 
+    def track_return(self, reward: np.ndarray, ended: np.ndarray) -> float | np.ndarray:
+        """With norm_reward: the running discounted return and its statistics moved on by
+        one step; the std that this step's rewards are divided by (1.0 without)."""
+        if not self.config.norm_reward:
+            return 1.0
+        if self.returns is None:
+            self.returns = np.zeros(len(reward))
+        self.returns = self.returns * self.config.gamma + reward
+        self.return_rms.update(self.returns)
+        self.returns[ended] = 0.0
+        return np.sqrt(self.return_rms.var + 1e-8)
+
     @property
     def ready(self) -> bool:
         return len(self.rollout) >= self.config.rollout_steps
@@ -278,7 +306,6 @@ class PPO:
             self.optimizer.param_groups[0]["lr"] = frac * c.learning_rate
         obs, mask, action = torch.stack(r.obs), torch.stack(r.mask), torch.stack(r.action)
         logp, value, done = torch.stack(r.logp), torch.stack(r.value), torch.stack(r.done)
-        steps = len(r)
         # reward scaling (norm_reward): each step's rewards over the running std of the
         # discounted return at that step
         reward = np.stack(r.reward) / np.asarray(r.return_std)[:, None]
@@ -289,14 +316,7 @@ class PPO:
         # GAE (Alg. 1 line 6)
         with torch.no_grad():
             next_value = self.net.value(self._obs(next_obs, learn=False)).squeeze(-1)
-            adv = torch.zeros_like(reward)
-            last = torch.zeros_like(next_value)
-            for t in reversed(range(steps)):
-                nxt = next_value if t == steps - 1 else value[t + 1]
-                live = 1.0 - done[t]
-                delta = reward[t] + c.gamma * nxt * live - value[t]
-                last = delta + c.gamma * c.gae_lambda * live * last
-                adv[t] = last
+            adv = gae(reward, value, done, next_value, c.gamma, c.gae_lambda)
             ret = adv + value
         # flatten the (steps, N) batch
         b_obs, b_mask = obs.flatten(0, 1), mask.flatten(0, 1)
@@ -341,7 +361,7 @@ class PPO:
                     stats["approx_kl"] += ((ratio - 1) - log_ratio).mean().item()
                     stats["clip_frac"] += ((ratio - 1).abs() > c.clip_coef).float().mean().item()
                 n_mb += 1
-        self.rollout = Rollout()
+        self.rollout = RolloutBuffer()
         self.updates += 1
         return {k: v / max(n_mb, 1) for k, v in stats.items()}
 
@@ -361,12 +381,20 @@ class PPO:
             "rollout": asdict(self.rollout),
         }
 
+    def policy_state(self) -> dict:
+        """What acting (and learning on from it) needs: state_dict() without the optimizer's
+        moments and the rollout under way, a third of the size. A model to deploy."""
+        d = self.state_dict()
+        del d["optimizer"], d["rollout"]
+        return d
+
     def load_state_dict(self, d: dict) -> None:
         if d.get("architecture_id") != self.architecture_id:
             raise ValueError(f"checkpoint architecture {d.get('architecture_id')!r} does not "
                              f"match this agent's {self.architecture_id!r}")
         self.net.load_state_dict(d["net"])
-        self.optimizer.load_state_dict(d["optimizer"])
+        if "optimizer" in d:   # a deployed model (policy_state) has no moments
+            self.optimizer.load_state_dict(d["optimizer"])
         self.obs_rms.load_state_dict(d["obs_rms"])
         self.return_rms.load_state_dict(d["return_rms"])
         self.returns = None if d["returns"] is None else np.array(d["returns"])
@@ -374,7 +402,7 @@ class PPO:
         set_rng_state(self.shuffle_rng, d["shuffle_rng"])
         self.updates, self.steps = d["updates"], d["steps"]
         self.total_updates = d["total_updates"]
-        self.rollout = Rollout(**d["rollout"])
+        self.rollout = RolloutBuffer(**d.get("rollout", {}))
 
     @classmethod
     def from_state_dict(cls, d: dict) -> PPO:

@@ -25,8 +25,9 @@ from sim_warehouse.config import Layout, WarehouseConfig
 from sim_warehouse.view import SlotView
 
 from . import checkpoint
+from .acting import DEFAULT_ACTING, check_acting, work_conserving
 from .env import WarehouseVecEnv
-from .observation import encode, observation_size
+from .observation import encode
 from .policies import Policy
 from .ppo import PPO, PPOConfig
 from .reward import RewardConfig
@@ -48,26 +49,37 @@ def train_seed(seed: int, warehouse_id: int) -> int:
 
 @dataclass(frozen=True)
 class Profile:
-    """How a warehouse's learner is sized: parallel copies of the warehouse, and the PPO
-    batch they fill (the rest of PPOConfig is the same for every profile)."""
+    """How a warehouse's learner is sized: parallel copies of the warehouse, the PPO batch
+    they fill, and the network (the rest of PPOConfig is the same for every profile)."""
 
     envs: int
     rollout_steps: int
     num_minibatches: int
     learning_rate: float
+    network: str = "mlp"
+    hidden: tuple[int, ...] = PPOConfig.hidden
+    update_epochs: int = PPOConfig.update_epochs
 
     def ppo(self, **overrides) -> PPOConfig:
         return PPOConfig(**{"rollout_steps": self.rollout_steps,
                             "num_minibatches": self.num_minibatches,
-                            "learning_rate": self.learning_rate, **overrides})
+                            "learning_rate": self.learning_rate, "network": self.network,
+                            "hidden": self.hidden, "update_epochs": self.update_epochs,
+                            **overrides})
 
 
 #: "paper": Table I's minibatches of 20 samples at lr 1e-4, bound by per-step overhead
 #: (about 1,000 env-steps/s); "fast": many copies of the warehouse and an update of 16
 #: minibatches per epoch (about 1,000 samples each), bound by arithmetic.
 #: `./wms bench --only ppo` measures both and compares what they learn.
+#: "per_robot": the fast profile's batch for the per-robot network, two layers of 64 and
+#: two epochs (its layers run once per robot: at Table I's width it does about 6x the
+#: MLP's arithmetic; two epochs learned as four did at equal env steps, in 3/4 the time).
 PROFILES = {"paper": Profile(envs=8, rollout_steps=256, num_minibatches=0, learning_rate=1e-4),
-            "fast": Profile(envs=256, rollout_steps=64, num_minibatches=16, learning_rate=3e-4)}
+            "fast": Profile(envs=256, rollout_steps=64, num_minibatches=16, learning_rate=3e-4),
+            "per_robot": Profile(envs=256, rollout_steps=64, num_minibatches=16,
+                                 learning_rate=3e-4, network="per_robot", hidden=(64, 64),
+                                 update_epochs=2)}
 
 
 @dataclass
@@ -112,16 +124,21 @@ class WarehouseLearner:
             action = self.agent.act(self.obs, self.mask)
             self.obs, self.mask, r, term, trunc, info = self.env.step(action)
             self.agent.record(r, term, trunc, info.get("final_obs"))
-            self._reward_sum += r
-            self._queue_sum += info["queue"]
-            if info["episode_end"]:   # every copy's window ends in the same slot
-                for i in range(self.env.num_envs):
-                    self.log.append(EpisodeLog(self.episodes, float(self._reward_sum[i]),
-                                               float(self._queue_sum[i] / self.env.episode_slots),
-                                               self.agent.steps))
-                    self.episodes += 1
-                self._reward_sum[:] = self._queue_sum[:] = 0.0
+            self.log_step(r, info)
         return self.agent.update(self.obs)
+
+    def log_step(self, r: np.ndarray, info: dict) -> None:
+        """A step's rewards and queues into the episode log (after the agent counted it)."""
+        assert self._reward_sum is not None and self._queue_sum is not None
+        self._reward_sum += r
+        self._queue_sum += info["queue"]
+        if info["episode_end"]:   # every copy's window ends in the same slot
+            for i in range(self.env.num_envs):
+                self.log.append(EpisodeLog(self.episodes, float(self._reward_sum[i]),
+                                           float(self._queue_sum[i] / self.env.episode_slots),
+                                           self.agent.steps))
+                self.episodes += 1
+            self._reward_sum[:] = self._queue_sum[:] = 0.0
 
     # Checkpoints ------------------------------------------------------------------
     def save(self, path: Path) -> None:
@@ -172,6 +189,17 @@ def learners_for(configs: list[WarehouseConfig], envs: int, seed: int, ppo: PPOC
                                     observation, reward_cfg) for c in configs]
 
 
+#: a warehouse's file in a run directory of ./wms train (and of the demo, the reproduction)
+CHECKPOINT_FILE = "checkpoint.pt"
+
+
+def checkpoint_path(out: str | Path, warehouse: WarehouseConfig | str) -> Path:
+    """Where a run directory holds a warehouse's checkpoint: <out>/<name>/checkpoint.pt,
+    name the warehouse's (WarehouseConfig.name, "warehouse_<m>")."""
+    name = warehouse.name if isinstance(warehouse, WarehouseConfig) else warehouse
+    return Path(out) / name / CHECKPOINT_FILE
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
     """Write a checkpoint atomically (a crash mid-save keeps the old file); its "config",
     a WarehouseConfig, is kept as the config's ROS parameters."""
@@ -209,19 +237,6 @@ def _damaged(path: str | Path, what: str, e: Exception) -> ValueError:
     return ValueError(f"checkpoint {str(path)!r}: damaged {what} ({type(e).__name__}: {reason})")
 
 
-def load_agent_for(path: str | Path, cfg: WarehouseConfig) -> tuple[PPO, str]:
-    """The agent of a checkpoint and its observation name, checked to fit cfg's fleet;
-    ValueError with one line if the file is missing, damaged or of another shape."""
-    agent, state = load_agent(path)
-    observation = state.get("observation", "paper")
-    need = observation_size(observation, cfg.n_robots)
-    if not agent.fits(need, cfg.n_robots):
-        raise ValueError(f"checkpoint {str(path)!r}: agent {agent.architecture_id} does not fit "
-                         f"{cfg.name} ({cfg.n_robots} robots, {observation} observation of "
-                         f"{need} values)")
-    return agent, observation
-
-
 def load_agent(path: str | Path) -> tuple[PPO, dict]:
     """The agent of a checkpoint, and the rest of the checkpoint (config, observation)."""
     state = load_checkpoint(path)
@@ -232,13 +247,19 @@ def load_agent(path: str | Path) -> tuple[PPO, dict]:
 
 
 def agent_policy(agent: PPO, observation: str, layout: Layout,
-                 deterministic: bool = True) -> Policy:
+                 acting: str = DEFAULT_ACTING) -> Policy:
     """A trained agent as a heuristic-shaped Policy (view, mask) -> actions, for the runner,
-    the evaluation and the node; it acts without learning (the normaliser stays fixed)."""
+    the evaluation and the node; it acts without learning (the normaliser stays fixed).
+    acting: wms_scheduler.acting's rule (deployed, most_probable or sample)."""
+    check_acting(acting)
 
     def act(view: SlotView, mask: np.ndarray) -> np.ndarray:
         obs = encode(observation, view, layout)
-        return agent.act(obs, mask, learn=False, deterministic=deterministic).astype(np.int8)
+        if acting == "deployed":
+            logp = agent.log_probs(obs, mask)
+            return work_conserving(logp, logp.argmax(-1), view.queue_len, view.robots.free)
+        return agent.act(obs, mask, learn=False,
+                         deterministic=acting == "most_probable").astype(np.int8)
 
     return act
 

@@ -218,7 +218,7 @@ def _train_ours(spec: RunSpec, cfg, gym_env: bool):
             agent.update(obs)
         else:
             learner.rollout_and_update()
-    return Trained(agent_policy(agent, "paper", cfg.layout), agent.steps,
+    return Trained(agent_policy(agent, "paper", cfg.layout, "most_probable"), agent.steps,
                    time.perf_counter() - start, time.process_time() - cpu0, split["env_s"],
                    split["update_s"], rss0)
 
@@ -366,15 +366,15 @@ def _ci(x) -> dict:
 def reference_policies(spec: RunSpec) -> dict:
     """Heuristics on the evaluation seeds, for the scale of the learned queues."""
     from sim_warehouse.config import load_preset
-    from wms_scheduler.policies import make_policy
+    from wms_scheduler.policy_spec import resolve
     from wms_scheduler.runner import run_policy
     from wms_scheduler.trainer import EVAL_SEED_BASE
 
     cfg = load_preset(spec.preset)[spec.warehouse]
     out = {}
     for name in ("fcfs_fastest", "random"):
-        summary, _ = run_policy([cfg] * spec.eval_warehouses,
-                                make_policy(name, cfg.layout, spec.seed), spec.eval_slots,
+        (policy,), _ = resolve(name, [cfg], seed=spec.seed)
+        summary, _ = run_policy([cfg] * spec.eval_warehouses, policy, spec.eval_slots,
                                 seed=EVAL_SEED_BASE + spec.seed)
         out[name] = _ci(summary.mean_queue)
     return out

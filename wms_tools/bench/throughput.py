@@ -5,7 +5,8 @@ fresh process (``wms_tools.bench.ppo.run_in_process``) training paper warehouse 
 the "fast" profile (wms_scheduler.trainer.PROFILES: 16 minibatches per epoch) for a few
 updates of BATCH samples, after one update of warm-up, at N = 8 and N = 1024 copies, for
 the Table I network ("mlp", paper observation) and the per-robot network ("per_robot",
-its observation). Its wall time is split into
+its observation) at Table I's widths and epochs and at its own (trainer.PROFILES's
+"per_robot": "per_robot_small"). Its wall time is split into
 
   engine             BatchEngine.step: the decision, services, time, arrivals
   observation        the slot view, the observation encoding and the action masks
@@ -21,6 +22,10 @@ runs the same network, batch and minibatches on N Gymnasium copies (DummyVecEnv)
 same run, at the same N.
 
 Nothing here asserts a time: the verdict on the targets (TARGET_*) is data in the JSON.
+The per-robot targets are ratios within one run, as absolute speeds on a shared machine
+vary 2x from day to day: per_robot_small's env-steps/s over the MLP's at N = 1024, its
+update's GFLOP/s over the matmul ceiling, its observation's share of the wall time, and
+the MLP's own update against the ceiling (that it keeps its speed).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 #: samples per update (rollout_steps = BATCH / N)
 BATCH = 16384
@@ -36,6 +41,24 @@ TARGET_STEPS_PER_S = 30_000      # per core, paper warehouse 1, Table I network
 TARGET_ENGINE_SLOTS_PER_S = 1_000_000   # at N = 1024
 TARGET_PEAK_RSS_BYTES = 1.5e9     # a training process at N = 1024
 OBSERVATION = {"mlp": "paper", "per_robot": "per_robot"}
+#: per_robot_small at N = 1024, against the same run's MLP and matmul ceiling
+TARGET_PER_ROBOT_SPEED_OF_MLP = 0.70
+TARGET_PER_ROBOT_UPDATE_OF_CEILING = 0.50
+TARGET_OBSERVATION_SHARE_BELOW = 0.10
+#: the MLP's update / ceiling at N = 1024 before the per-robot work (docs/results/
+#: bench_ppo.json of 2026-12-15: 0.35); it keeps its speed if it stays within 10% of it
+MLP_UPDATE_OF_CEILING_BEFORE = 0.35
+
+
+def measured() -> dict:
+    """What compare() runs: name -> (network, PPOConfig overrides on the fast profile):
+    per_robot at Table I's widths, and per_robot_small, the per_robot profile's."""
+    from wms_scheduler.trainer import PROFILES
+
+    small = PROFILES["per_robot"]
+    return {"mlp": ("mlp", {}), "per_robot": ("per_robot", {}),
+            "per_robot_small": ("per_robot", {"hidden": small.hidden,
+                                              "update_epochs": small.update_epochs})}
 
 
 @dataclass(frozen=True)
@@ -50,6 +73,8 @@ class Spec:
     threads: int = 1
     batch: int = BATCH
     """samples per update"""
+    overrides: dict = field(default_factory=dict)
+    """PPOConfig fields set over the fast profile's (hidden, update_epochs)"""
 
     @property
     def rollout_steps(self) -> int:
@@ -107,7 +132,7 @@ def run_child(spec: Spec) -> dict:
     torch.set_num_threads(spec.threads)
     cfg = load_preset(spec.preset)[spec.warehouse]
     ppo = PROFILES["fast"].ppo(seed=spec.seed, network=spec.network,
-                               rollout_steps=spec.rollout_steps)
+                               rollout_steps=spec.rollout_steps, **spec.overrides)
     learner = WarehouseLearner.create(cfg, spec.envs, spec.seed, ppo, OBSERVATION[spec.network])
     learner.rollout_and_update()   # warm-up: allocations, torch's first calls
     env, agent = learner.env, learner.agent
@@ -124,7 +149,9 @@ def run_child(spec: Spec) -> dict:
     steps = agent.steps - steps0
     split["other"] = wall - sum(split.values())
     flops = update_flops(agent, ppo.batch_size(spec.envs)) * spec.updates
-    return {"network": spec.network, "envs": spec.envs, "rollout_steps": spec.rollout_steps,
+    return {"network": spec.network, "hidden": list(ppo.hidden),
+            "update_epochs": ppo.update_epochs, "envs": spec.envs,
+            "rollout_steps": spec.rollout_steps,
             "samples_per_minibatch": ppo.samples_per_minibatch(ppo.batch_size(spec.envs)),
             "env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall,
             "env_steps_per_cpu_s": steps / cpu,
@@ -134,19 +161,48 @@ def run_child(spec: Spec) -> dict:
             "peak_rss_bytes": _status_bytes("VmHWM"), "torch_threads": torch.get_num_threads()}
 
 
+def per_robot_targets(ours: dict, ceiling: float) -> dict:
+    """The per-robot targets, each a ratio within this run, with its verdict."""
+    small, mlp = ours["per_robot_small_n1024"], ours["mlp_n1024"]
+    speed = small["env_steps_per_s"] / mlp["env_steps_per_s"]
+    update = small["update_gflops_per_s"] / ceiling
+    observation = small["time_share"]["observation"]
+    mlp_update = mlp["update_gflops_per_s"] / ceiling
+    return {
+        "hidden": small["hidden"], "update_epochs": small["update_epochs"],
+        "env_steps_per_s_of_mlp": speed,
+        "env_steps_per_s_of_mlp_wanted": TARGET_PER_ROBOT_SPEED_OF_MLP,
+        "speed_met": speed >= TARGET_PER_ROBOT_SPEED_OF_MLP,
+        "update_of_matmul_ceiling": update,
+        "update_of_matmul_ceiling_wanted": TARGET_PER_ROBOT_UPDATE_OF_CEILING,
+        "update_met": update >= TARGET_PER_ROBOT_UPDATE_OF_CEILING,
+        "observation_share": observation,
+        "observation_share_wanted_below": TARGET_OBSERVATION_SHARE_BELOW,
+        "observation_met": observation < TARGET_OBSERVATION_SHARE_BELOW,
+        "mlp_update_of_matmul_ceiling": mlp_update,
+        "mlp_update_of_matmul_ceiling_before": MLP_UPDATE_OF_CEILING_BEFORE,
+        "mlp_keeps_speed_met": mlp_update >= 0.9 * MLP_UPDATE_OF_CEILING_BEFORE,
+        "table_i_widths_env_steps_per_s_of_mlp": (ours["per_robot_n1024"]["env_steps_per_s"]
+                                                  / mlp["env_steps_per_s"]),
+        "where": "per_robot_small (per_robot observation and network, the per_robot "
+                 "profile's widths and epochs) against mlp, N = 1024, one thread, the same run",
+    }
+
+
 def compare(quick: bool, seed: int, log=None) -> dict:
-    """Ours at N = 8 and 1024 for both networks, MaskablePPO at both N, and the ceiling."""
+    """Ours at N = 8 and 1024 for each of measured(), MaskablePPO at both N, the ceiling."""
     from wms_tools.bench import ppo as ppo_bench
 
     updates, batch = (1, 2048) if quick else (3, BATCH)
     sizes = (8, 1024)
     ours = {}
-    for network in OBSERVATION:
+    for name, (network, overrides) in measured().items():
         for n in sizes:
-            spec = Spec(network=network, envs=n, updates=updates, seed=seed, batch=batch)
+            spec = Spec(network=network, envs=n, updates=updates, seed=seed, batch=batch,
+                        overrides=overrides)
             if log:
-                log(f"ppo throughput: ours, {network}, N = {n}")
-            ours[f"{network}_n{n}"] = ppo_bench.run_in_process(
+                log(f"ppo throughput: ours, {name}, N = {n}")
+            ours[f"{name}_n{n}"] = ppo_bench.run_in_process(
                 "wms_tools.bench.throughput", asdict(spec), spec.threads)
     peers = {}
     for n in sizes:
@@ -180,6 +236,7 @@ def compare(quick: bool, seed: int, log=None) -> dict:
                                                 / peers["sb3_maskable_n1024"]["env_steps_per_s"]),
             "where": "mlp (Table I network, paper observation), N = 1024, one thread",
         },
+        "per_robot_target": per_robot_targets(ours, ceiling["ceiling"]),
         "notes": {
             "env_steps_per_s": "env steps of all copies / wall time of the timed updates "
                                "(rollouts and updates), one process on one thread",

@@ -8,8 +8,8 @@ agents; a model that does not fit the preset is refused before any node starts),
 slots and rounds done are shown while the graph runs. Afterwards, per warehouse:
 the mean queue during the ROS run (from the recording, read back with
 mcap-ros2-support), then, evaluated on the same held-out seeds (./wms evaluate's code):
-the federated agents, DL agents trained in-process for as many updates with the same
-seed and start (both sampling their actions, as in training), and the heuristics
+the federated agents, DL agents trained in-process (./wms train's driver) for as many
+updates from the same start (both acting as deployed: wms_scheduler.acting), and the heuristics
 fcfs_fastest and nearest (time-average queues); with the eq 7 bound beside them. From
 scratch, a few minutes of training teach PPO little: ./wms train trains for longer.
 
@@ -40,12 +40,13 @@ from rich.table import Table
 from sim_warehouse.config import ConfigError, load_preset
 from sim_warehouse.stats import batch_means_ci
 from sim_warehouse.theory import warehouse_analysis
-from wms_scheduler.evaluation import evaluate, resolve_policies
-from wms_scheduler.federated import start_from
-from wms_scheduler.policies import HEURISTICS, make_policy
+from wms_scheduler.evaluation import evaluate, evaluation_seed
+from wms_scheduler.policies import HEURISTICS
+from wms_scheduler.policy_spec import resolve
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.runner import run_policy
-from wms_scheduler.trainer import WarehouseLearner, load_agent
+from wms_scheduler.trainer import load_agent
+from wms_scheduler.training import TrainingRun, train
 from wms_tools.cli import COMMANDS
 from wms_tools.cli.common import new_run_dir, run_command
 from wms_tools.launch import graph, workspace
@@ -102,8 +103,8 @@ def summarise(preset: str, policy: str, slots: int, recording: Path) -> list[dic
         s = series.get(cfg.warehouse_id, {})
         queue = s.get("queue", np.zeros(0))
         mean, half = batch_means_ci(queue) if queue.size else (float("nan"), float("nan"))
-        inproc, _ = run_policy([cfg], make_policy(policy, cfg.layout, cfg.seed), slots,
-                               seed=cfg.seed)
+        (same,), _ = resolve(policy, [cfg], seed=cfg.seed)   # the WMS node's policy
+        inproc, _ = run_policy([cfg], same, slots, seed=cfg.seed)
         theory = warehouse_analysis(cfg)
         out.append({
             "warehouse": cfg.name, "label": f"wh{cfg.warehouse_id}",
@@ -207,6 +208,8 @@ def main(argv: list[str]) -> int:
 ROLLOUT = 256
 MODELS = workspace.ROOT / "docs" / "results" / "model"
 """the committed trained models: <preset name>.npz, the default start of --mode fl"""
+EVAL_ACTING = "deployed"
+"""how the FL and DL agents act in the evaluation after the run (wms_scheduler.acting)"""
 SHORT = {"fcfs_fastest": "fcfs", "nearest": "nearest"}
 """the heuristics' column labels, short enough for an 80-column table"""
 
@@ -296,19 +299,17 @@ class GraphProgress:
             self.console.print(self._line())
 
 
-def dl_learners(configs, model_file: Path | None) -> list[WarehouseLearner]:
-    """DL's learners: the WMSs' agents (same seed, same start: the model or new), learning
-    in-process without averaging."""
+def train_dl(configs, model_file: Path | None, updates: int, out: Path) -> None:
+    """DL in-process (wms_scheduler.training's driver): the WMSs' agents (the same start:
+    the model or new; ./wms train's seeds) learning without averaging for `updates` PPO
+    updates of ROLLOUT slots, one copy of each warehouse, checkpoints into `out`."""
     model, state = load_agent(model_file) if model_file else (None, {})
-    ppo = PPOConfig(rollout_steps=ROLLOUT, **({"network": model.config.network} if model
-                                              else {}))
-    learners = []
-    for cfg in configs:
-        learner = WarehouseLearner.create(cfg, 1, 0, ppo, state.get("observation", "paper"))
-        if model is not None:
-            start_from(learner.agent, model)
-        learners.append(learner)
-    return learners
+    ppo = PPOConfig(rollout_steps=ROLLOUT, network=model.config.network,
+                    hidden=model.config.hidden) if model else PPOConfig(rollout_steps=ROLLOUT)
+    run = TrainingRun(configs, ppo, envs=1,
+                      observation=state.get("observation", "paper"), updates=updates,
+                      initial_model=model_file)
+    train(run, out, checkpoint_every=0)
 
 
 def fl_table(rows: list[dict], columns: dict[str, str], title: str) -> Table:
@@ -339,7 +340,8 @@ def fl_legend(configs, model_file: Path | None, updates: int) -> list[str]:
             f"FL: the federated agents after it, {start}, {updates} updates of {ROLLOUT} slots",
             f"DL: each warehouse alone, in-process, {start}, as many updates",
             "fcfs: fcfs_fastest; nearest: nearest free robot; eq 7: the bound",
-            "The agents sample their actions, as in training. Longer training:",
+            "The agents act as deployed: most probable action, no free robot idle",
+            "while a task waits (wms_scheduler/acting.py). Longer training:",
             "./wms train --mode fl|dl, then ./wms evaluate."]
 
 
@@ -367,17 +369,13 @@ def federated_demo(args, configs, out: Path, console: Console) -> int:
     console.print(f"FL over ROS: {rounds - 1} global models after the initial one; "
                   f"training DL in-process for {updates} updates, then evaluating...")
     torch.set_num_threads(1)
-    for learner in dl_learners(configs, model_file):   # DL: no averaging
-        for _ in range(updates):
-            learner.rollout_and_update()
-        learner.save(out / "dl" / learner.config.name / "checkpoint.pt")
+    train_dl(configs, model_file, updates, out / "dl")
     policies = {"FL (ROS)": str(out), "DL": str(out / "dl"), "fcfs_fastest": "fcfs_fastest",
                 "nearest": "nearest"}
     results = {}
     for policy_name, spec in policies.items():
-        # the agents sample, as they did in training: each robot's most probable action
-        # alone makes a young per-robot policy idle its robots all at once
-        pols, _ = resolve_policies(spec, configs, sample=True)
+        # deployed as an operator would run them: the most probable action, work-conserving
+        pols, _ = resolve(spec, configs, seed=evaluation_seed(0), acting=EVAL_ACTING)
         results[policy_name] = evaluate(configs, pols, episodes=args.episodes)
     rows = []
     for i, cfg in enumerate(configs):

@@ -2,7 +2,7 @@
 95% confidence intervals over independent episodes on evaluation seeds.
 
 The numbers come from :func:`wms_scheduler.evaluation.evaluate`; this module reads the
-arguments, picks the policy (:func:`wms_scheduler.evaluation.resolve_policies`) and prints.
+arguments, picks the policy (:func:`wms_scheduler.policy_spec.resolve`) and prints.
 """
 
 from __future__ import annotations
@@ -15,8 +15,10 @@ import textwrap
 from sim_warehouse.config import ConfigError, load_preset
 from sim_warehouse.stats import mean_ci
 from sim_warehouse.theory import warehouse_analysis
-from wms_scheduler.evaluation import METRICS, evaluate, resolve_policies
+from wms_scheduler.acting import ACTING, DEFAULT_ACTING
+from wms_scheduler.evaluation import METRICS, evaluate, evaluation_seed
 from wms_scheduler.policies import HEURISTICS, REFERENCES
+from wms_scheduler.policy_spec import resolve
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
 from wms_tools.cli import COMMANDS
 from wms_tools.cli.common import parse_rates, print_result, run_command
@@ -32,11 +34,15 @@ EPILOG = f"""\
     a reference:          {', '.join(REFERENCES)} (a rollout policy: at each decision it
                           simulates candidate decisions ahead under `nearest` and takes
                           the best; not learned, a yardstick of what scheduling can gain);
-    a checkpoint file:    DIR/warehouse_<m>/checkpoint.pt of `./wms train`; its agent
-                          schedules every warehouse evaluated (most probable action);
+    a checkpoint file:    DIR/warehouse_<m>/checkpoint.pt of `./wms train` (or a model
+                          .npz); its agent schedules every warehouse evaluated;
     a run directory:      DIR of `./wms train`; each warehouse its own checkpoint.
 A checkpoint must fit the warehouse's fleet size (one observation entry and one action
-per robot).
+per robot). Its agent acts by --acting (wms_scheduler.acting):
+    deployed              the most probable action, made work-conserving: no free robot
+                          idles while a task waits that no other robot takes (default);
+    most_probable         each robot's most probable action as it is, idling included;
+    sample                drawn from the policy, as in training (--sample: the same).
 
 An episode is cfg.episode_slots slots from an empty warehouse, as in training. Every
 statistic is averaged within an episode, then over --episodes independent episodes, with
@@ -46,7 +52,7 @@ the same numbers; the same preset, rates, warehouses and seed give every policy 
 arrivals (paired comparisons); --warehouse or --rates change the batch and so the draws.
 
 JSON (--json): one object with the keys
-    policy, against, preset, warehouse
+    policy, against, acting, preset, warehouse
                                the arguments (against: null without --against; warehouse:
                                m or null for all)
     rates_override             [LI, LO] or null
@@ -94,9 +100,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="override every warehouse's lambda_I,lambda_O [tasks/min]")
     p.add_argument("--episodes", type=int, default=30, help="episodes per warehouse (default 30)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
-    p.add_argument("--sample", action="store_true",
-                   help="a checkpoint's agent samples its actions (the stochastic policy PPO "
-                        "trains) instead of taking each robot's most probable one")
+    p.add_argument("--acting", choices=ACTING, default=DEFAULT_ACTING,
+                   help="how a checkpoint's agent acts (see below; default "
+                        f"{DEFAULT_ACTING})")
+    p.add_argument("--sample", dest="acting", action="store_const", const="sample",
+                   help="--acting sample (kept for older commands)")
     p.add_argument("--warmup", type=int, default=0, metavar="SLOTS",
                    help="slots at the start of each episode left out of the statistics")
     p.add_argument("--reward", choices=REWARD_KINDS, default="paper",
@@ -142,9 +150,10 @@ def prepare(args):
             raise ConfigError(f"--warmup: {args.warmup}: must be in [0, episode_slots = "
                               f"{cfg.episode_slots})")
     reward_cfg = RewardConfig(args.reward)
-    policies, sources = resolve_policies(args.policy, cfgs, args.seed, args.sample)
+    seed = evaluation_seed(args.seed)      # the policies' own draws, above training seeds
+    policies, sources = resolve(args.policy, cfgs, seed=seed, acting=args.acting)
     against = (None if args.against is None else
-               resolve_policies(args.against, cfgs, args.seed, args.sample)[0])
+               resolve(args.against, cfgs, seed=seed, acting=args.acting)[0])
     return rates, cfgs, (policies, against), sources, reward_cfg
 
 
@@ -183,7 +192,7 @@ def run(args, prepared) -> dict:
         # only the route model's instability matters to a run (analyze also notes eq 6's)
         entry["warnings"] = [m for m in theory["warnings"] if m.startswith("unstable:")]
         out.append(entry)
-    return {"policy": args.policy, "against": args.against, "sample": args.sample,
+    return {"policy": args.policy, "against": args.against, "acting": args.acting,
             "preset": str(args.preset),
             "warehouse": args.warehouse,
             "rates_override": list(rates) if rates is not None else None,

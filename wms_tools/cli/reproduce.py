@@ -20,8 +20,11 @@ same code with fewer seeds and episodes.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
+import threading
+import time
 from pathlib import Path
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -41,7 +44,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, help="training seeds (default 5; --quick 2)")
     p.add_argument("--episodes", type=int, help="training episodes per warehouse, FL and "
                    "DL (default 5000, the paper's budget; --quick 8)")
-    p.add_argument("--preset", default="paper")
+    p.add_argument("--preset", default="paper", help="the paper section's preset")
+    p.add_argument("--sections", default=",".join(reproduce.SECTIONS),
+                   help="comma-separated, of " + ", ".join(reproduce.SECTIONS) + " (default "
+                        "all): paper: the paper's experiments; heavy: the per-robot model on "
+                        "config/paper_heavy.yaml; mixed: fleets of 6, 10 and 14 robots")
     p.add_argument("--out", type=Path, help="output directory (default runs/<UTC time>)")
     p.add_argument("--report-only", action="store_true",
                    help="train and evaluate nothing: rewrite --out's RESULTS.md and figures "
@@ -54,6 +61,12 @@ def _run(args: argparse.Namespace) -> int:
         return _report_only(args)
     plan = reproduce.QUICK if args.quick else reproduce.Plan()
     load_preset(args.preset)
+    sections = tuple(x.strip() for x in args.sections.split(",") if x.strip())
+    unknown = [x for x in sections if x not in reproduce.SECTIONS]
+    if unknown or not sections:
+        raise ConfigError(f"--sections: {args.sections!r}: expected some of "
+                          f"{', '.join(reproduce.SECTIONS)}")
+    plan = dataclasses.replace(plan, sections=sections)
     for key in ("seeds", "episodes"):
         value = getattr(args, key)
         if value is not None:
@@ -64,14 +77,43 @@ def _run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     with Progress(TextColumn("[bold]reproduce"), BarColumn(),
                   TextColumn("{task.completed}/{task.total} training runs"),
-                  TimeElapsedColumn()) as bar:
-        task = bar.add_task("train", total=None)
-        results = reproduce.run(args.preset, plan, out,
-                                lambda n, total: bar.update(task, completed=n, total=total))
+                  TimeElapsedColumn(), TextColumn("ETA {task.fields[eta]}"),
+                  redirect_stdout=False) as bar:
+        task = bar.add_task("train", total=len(reproduce.plan_jobs(args.preset, plan)),
+                            eta="?")
+
+        state = {"n": 0, "total": bar.tasks[0].total, "eta": "?"}
+
+        def progress(n: int, total: int, eta_s: float) -> None:
+            state.update(n=n, total=total, eta=f"{eta_s / 60:.0f} min")
+            bar.update(task, completed=n, total=total, eta=state["eta"])
+
+        with _heartbeat(state, quiet=bar.console.is_terminal):
+            results = reproduce.run(args.preset, plan, out, progress)
     write_outputs(results, out)
     print(f"wms reproduce: {out}/RESULTS.md, results.json, fig4-8 PNGs "
           f"({results['wall_s']:.0f} s)")
     return 0
+
+
+@contextlib.contextmanager
+def _heartbeat(state: dict, quiet: bool, every_s: float = 10.0):
+    """Not on a terminal (a log file, CI): a progress line every `every_s` seconds."""
+    stop = threading.Event()
+    start = time.monotonic()
+
+    def beat():
+        while not stop.wait(every_s):
+            print(f"reproduce: {state['n']}/{state['total']} training runs, "
+                  f"{(time.monotonic() - start) / 60:.1f} min, ETA {state['eta']}", flush=True)
+
+    thread = None if quiet else threading.Thread(target=beat, daemon=True)
+    if thread:
+        thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
 
 
 def _report_only(args: argparse.Namespace) -> int:

@@ -7,19 +7,18 @@ the server aggregates (--aggregation) and the selected load the global model. In
 also fed_rounds.csv (one row per round) and fed_server.pt (the server's checkpoint).
 --network per_robot --observation per_robot: one model for every fleet size (weights
 shared over robots), so warehouses of different fleets federate (preset mixed_fleets).
+--warm-start HEURISTIC: the agents first imitate the heuristic for
+--warm-start-iterations epochs (wms_scheduler.imitation), then learn by PPO; the warm
+start's slots count toward --episodes.
 Per warehouse, in <out>/warehouse_<m>/: log.csv (one row per episode: reward, mean queue,
 steps), checkpoint.pt (agent, optimizer, normaliser, RNG and environment state: resume
 with --resume), and in <out>/: training.png (reward and queue against episodes) and
-summary.json.
+summary.json. The loop is wms_scheduler.training's, shared with ./wms reproduce.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import dataclasses
-import json
-import sys
 import time
 from pathlib import Path
 
@@ -29,12 +28,14 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from fed_server.aggregation import RULES
 from fed_server.rounds import FedConfig
 from sim_warehouse.config import ConfigError, load_preset
-from wms_scheduler.federated import FederatedTrainer
+from wms_scheduler.imitation import ImitationConfig
 from wms_scheduler.networks import NETWORKS
 from wms_scheduler.observation import OBSERVATIONS
+from wms_scheduler.policies import HEURISTICS
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.reward import REWARD_KINDS, RewardConfig
-from wms_scheduler.trainer import PROFILES, WarehouseLearner, learners_for, train_seed
+from wms_scheduler.trainer import CHECKPOINT_FILE, PROFILES, train_seed
+from wms_scheduler.training import TrainingRun, train
 from wms_tools.cli import COMMANDS
 from wms_tools.cli.common import new_run_dir, run_command
 from wms_tools.experiments import plots
@@ -59,32 +60,45 @@ def parser() -> argparse.ArgumentParser:
                    help="inproc: the batched engine in this process")
     p.add_argument("--preset", default="paper")
     p.add_argument("--episodes", type=int, default=200, help="episodes per warehouse")
-    p.add_argument("--profile", choices=list(PROFILES), default="fast",
+    p.add_argument("--profile", choices=list(PROFILES),
                    help="fast: 256 copies, 16 minibatches per epoch, lr 3e-4 (about 25x the "
-                        "env-steps/s); paper: 8 copies, Table I's minibatch 20 and lr 1e-4. "
-                        "--envs and the PPO flags below override its values (default fast)")
+                        "env-steps/s); paper: 8 copies, Table I's minibatch 20 and lr 1e-4; "
+                        "per_robot: fast's batch for the per-robot network, 64,64 wide, 2 "
+                        "epochs. --envs and the PPO flags below override its values (default "
+                        "per_robot with --network per_robot, else fast)")
     p.add_argument("--envs", type=int, help="parallel copies of each warehouse "
                    "(default: the profile's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, help="output directory (default runs/<UTC time>)")
     p.add_argument("--resume", action="store_true", help="continue from <out>'s checkpoints")
-    p.add_argument("--observation", choices=OBSERVATIONS, default="paper")
+    p.add_argument("--observation", choices=OBSERVATIONS,
+                   help="default per_robot for the per_robot network, else paper")
     p.add_argument("--reward", choices=REWARD_KINDS, default="paper")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (1: the networks are small; the engine is numpy)")
-    p.add_argument("--checkpoint-every", type=int, default=10, help="updates between checkpoints")
-    p.add_argument("--hidden", type=_hidden, default=PPOConfig.hidden,
-                   help="PPO: hidden layer widths, comma-separated "
-                        f"(default {','.join(map(str, PPOConfig.hidden))}, Table I)")
+    p.add_argument("--checkpoint-every", type=int, default=10,
+                   help="dl: epochs, fl: rounds between checkpoints (0: at the end only; "
+                        "none during the warm start)")
+    p.add_argument("--warm-start", choices=["none", *HEURISTICS],
+                   help="imitate this heuristic before PPO (wms_scheduler.imitation: DAgger); "
+                        "in fl its epochs are the rounds' local epochs (default nearest for "
+                        "the per_robot network, whose observation shows what nearest decides "
+                        "by; none for mlp, the paper's)")
+    p.add_argument("--warm-start-iterations", type=int, metavar="N",
+                   help="imitation epochs per warehouse before PPO "
+                        f"(default {ImitationConfig.iterations})")
+    p.add_argument("--hidden", type=_hidden,
+                   help="PPO: hidden layer widths, comma-separated (default: the profile's; "
+                        f"{','.join(map(str, PPOConfig.hidden))} is Table I's)")
     for name, f in PPOConfig.__dataclass_fields__.items():
         if name in _NOT_FLAGS:
             continue
         flag = "--" + name.replace("_", "-")
         if name == "network":
-            p.add_argument(flag, choices=list(NETWORKS), default=f.default,
-                           help=f"PPO: mlp (Table I, one fleet size) or per_robot (weights "
-                                f"shared over robots, any fleet size; needs --observation "
-                                f"per_robot) (default {f.default})")
+            p.add_argument(flag, choices=list(NETWORKS),
+                           help="PPO: mlp (Table I, one fleet size) or per_robot (weights "
+                                "shared over robots, any fleet size; needs --observation "
+                                "per_robot) (default: the profile's)")
         elif f.type in ("bool", bool):
             p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"),
                            default=f.default, help=f"PPO: {name} (default {f.default})")
@@ -102,7 +116,7 @@ def parser() -> argparse.ArgumentParser:
 #: follows from the observation, hidden has its own parser
 _NOT_FLAGS = ("hidden", "seed", "robot_features")
 #: PPOConfig fields a Profile sets: their flags default to the profile's
-_PROFILE_FIELDS = ("rollout_steps", "num_minibatches", "learning_rate")
+_PROFILE_FIELDS = ("rollout_steps", "num_minibatches", "learning_rate", "update_epochs")
 
 
 def _hidden(text: str) -> tuple[int, ...]:
@@ -115,13 +129,30 @@ def _hidden(text: str) -> tuple[int, ...]:
     return widths
 
 
+def defaults(args) -> None:
+    """The defaults that follow from other flags: the profile from the network, the
+    network, hidden widths and observation from the profile, the warm start from the
+    network (see --help)."""
+    if args.profile is None:
+        args.profile = "per_robot" if args.network == "per_robot" else "fast"
+    network = args.network or PROFILES[args.profile].network
+    if args.observation is None:
+        args.observation = "per_robot" if network == "per_robot" else "paper"
+    if args.warm_start is None:
+        args.warm_start = "nearest" if network == "per_robot" else "none"
+
+
 def ppo_config(args) -> PPOConfig:
+    defaults(args)
     values = {n: getattr(args, n) for n in PPOConfig.__dataclass_fields__
               if n not in _NOT_FLAGS and getattr(args, n) is not None}
-    if values["network"] == "per_robot" and args.observation != "per_robot":
+    if args.hidden is not None:
+        values["hidden"] = args.hidden
+    config = PROFILES[args.profile].ppo(seed=args.seed, **values)
+    if config.network == "per_robot" and args.observation != "per_robot":
         raise ConfigError(f"--network per_robot: needs --observation per_robot (robot blocks "
                           f"of the same features for every robot), not {args.observation!r}")
-    return PROFILES[args.profile].ppo(seed=args.seed, hidden=args.hidden, **values)
+    return config
 
 
 def _checked(args: argparse.Namespace):
@@ -135,133 +166,54 @@ def _checked(args: argparse.Namespace):
         train_seed(args.seed, 0)   # in range, or the one-line error
         fed = FedConfig(m_bar=args.m_bar, local_epochs=args.local_epochs,
                         aggregation=args.aggregation, trim=args.trim, seed=args.seed)
+        warm_start = None if args.warm_start == "none" else ImitationConfig(
+            teacher=args.warm_start, **({} if args.warm_start_iterations is None
+                                        else {"iterations": args.warm_start_iterations}))
     except ValueError as exc:      # the cores' dataclasses refuse with ValueError too
         raise ConfigError(str(exc)) from exc
     for key in ("episodes", "envs", "threads"):
         if getattr(args, key) < 1:
             raise ConfigError(f"--{key}: {getattr(args, key)}: must be >= 1")
-    return configs, ppo, reward_cfg, fed
+    if args.checkpoint_every < 0:
+        raise ConfigError(f"--checkpoint-every: {args.checkpoint_every}: must be >= 0")
+    return configs, ppo, reward_cfg, fed, warm_start
 
 
 def _run(args: argparse.Namespace) -> int:
-    configs, ppo, reward_cfg, fed = _checked(args)
+    configs, ppo, reward_cfg, fed, warm_start = _checked(args)
     torch.set_num_threads(args.threads)
     out = args.out or new_run_dir()
-    out.mkdir(parents=True, exist_ok=True)
-    learners = []
-    for cfg in configs:
-        ckpt = out / cfg.name / "checkpoint.pt"
-        if args.resume and ckpt.exists():
-            learners.append(_resumed(WarehouseLearner.load, ckpt))
-        else:
-            (learner,) = learners_for([cfg], args.envs, args.seed, ppo, args.observation,
-                                      reward_cfg)
-            learners.append(learner)
-    trainer = None
-    if args.mode == "fl":
-        try:
-            trainer = FederatedTrainer(learners, fed, init_seed=args.seed)
-        except ValueError as e:
-            print(f"wms train: {e}", file=sys.stderr)
-            return 2
-        if args.resume and (out / "fed_server.pt").exists():
-            _resumed(trainer.load_server, out)   # the learners' weights: their checkpoints
-        elif not args.resume:
-            (out / "fed_rounds.csv").write_text("round,selected,accepted,stragglers,steps\n")
-    written = {ln.config.name: len(ln.log) if args.resume else 0 for ln in learners}
-    if not args.resume:
-        for ln in learners:
-            _csv_header(out / ln.config.name / "log.csv")
-    start, steps0 = time.monotonic(), sum(ln.agent.steps for ln in learners)
+    run = TrainingRun(configs, ppo, args.envs, args.seed, args.observation, reward_cfg,
+                      args.mode, fed, episodes=args.episodes, warm_start=warm_start)
+    first: tuple[float, int] | None = None    # (time, steps) after the first epoch
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                   TextColumn("{task.completed:.0f}/{task.total:.0f} episodes"),
                   TextColumn("{task.fields[status]}"), TimeElapsedColumn()) as bar:
-        task = bar.add_task(f"train {args.mode}", total=args.episodes * len(learners),
+        task = bar.add_task(f"train {args.mode}", total=args.episodes * len(configs),
                             status="")
-        updates = 0
-        while any(ln.episodes < args.episodes for ln in learners):
-            if trainer is None:
-                for ln in learners:
-                    if ln.episodes < args.episodes:
-                        ln.rollout_and_update()
-            else:   # rounds keep every warehouse in step, so all train to the last round
-                result = trainer.round()
-                with open(out / "fed_rounds.csv", "a") as f:
-                    f.write(f"{result.round},{_ids(result.selected)},{_ids(result.accepted)},"
-                            f"{_ids(result.stragglers)},{learners[0].agent.steps}\n")
-            updates += 1
-            for ln in learners:
-                _csv_append(out / ln.config.name / "log.csv", ln.log[written[ln.config.name]:])
-                written[ln.config.name] = len(ln.log)
-            if updates % args.checkpoint_every == 0:
-                _save(learners, trainer, out)
-            rate = (sum(ln.agent.steps for ln in learners) - steps0) / (time.monotonic() - start)
+
+        def progress(learners) -> None:
+            nonlocal first
+            now, steps = time.monotonic(), sum(ln.agent.steps for ln in learners)
+            first = first or (now, steps)
+            rate = (steps - first[1]) / max(now - first[0], 1e-9)
             last = [ln.log[-1] for ln in learners if ln.log]
             status = "  ".join(f"{ln.config.name[-1]}: r {e.reward:.0f} q {e.mean_queue:.2f}"
                                for ln, e in zip(learners, last))
             bar.update(task, completed=sum(min(ln.episodes, args.episodes) for ln in learners),
                        status=f"{status}  {rate:,.0f} steps/s")
-    _save(learners, trainer, out)
-    summary = {"mode": args.mode, "preset": args.preset, "seed": args.seed,
-               "profile": args.profile, "envs": args.envs,
-               "episodes": args.episodes, "wall_s": time.monotonic() - start,
-               "ppo": vars(ppo) | {"hidden": list(ppo.hidden)},
-               "fed": dataclasses.asdict(fed) if trainer else None,
-               "fed_status": trainer.core.status() if trainer else None,
-               "warehouses": {ln.config.name: {
-                   "episodes": ln.episodes, "steps": ln.agent.steps,
-                   "last10_mean_queue": _tail_mean([e.mean_queue for e in ln.log]),
-                   "last10_reward": _tail_mean([e.reward for e in ln.log]),
-                   "checkpoint": str(out / ln.config.name / "checkpoint.pt")}
-                   for ln in learners}}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+        learners, _, _ = train(run, out, resume=args.resume,
+                               checkpoint_every=args.checkpoint_every,
+                               meta={"preset": args.preset, "profile": args.profile},
+                               on_progress=progress)
     plots.training_curves({ln.config.name: ln.log for ln in learners}, out / "training.png",
                           title=f"{args.mode.upper()} training, preset {args.preset}, "
                                 f"seed {args.seed}")
-    print(f"wms train: {out}/summary.json, training.png, warehouse_<m>/log.csv, checkpoint.pt")
+    print(f"wms train: {out}/summary.json, training.png, warehouse_<m>/log.csv, "
+          f"{CHECKPOINT_FILE}")
     return 0
 
 
 def main(argv: list[str]) -> int:
     return run_command("wms train", parser(), _run, argv)
-
-
-def _resumed(load, path: Path):
-    """load(path) for --resume; a checkpoint that cannot be used (missing, empty, damaged,
-    another run's) is bad input: ConfigError, its one line, exit 2."""
-    try:
-        return load(path)
-    except ValueError as e:
-        raise ConfigError(f"--resume: {e}") from None
-
-
-def _ids(ids) -> str:
-    return " ".join(map(str, ids))
-
-
-def _save(learners, trainer, out: Path) -> None:
-    if trainer is not None:
-        trainer.save(out)
-    else:
-        for ln in learners:
-            ln.save(out / ln.config.name / "checkpoint.pt")
-
-
-def _tail_mean(x: list[float], n: int = 10) -> float | None:
-    return sum(x[-n:]) / len(x[-n:]) if x else None
-
-
-FIELDS = ("episode", "reward", "mean_queue", "steps")
-
-
-def _csv_header(path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
-        csv.writer(f).writerow(FIELDS)
-
-
-def _csv_append(path: Path, rows) -> None:
-    with open(path, "a", newline="") as f:
-        w = csv.writer(f)
-        for e in rows:
-            w.writerow([getattr(e, k) for k in FIELDS])

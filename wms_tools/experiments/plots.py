@@ -43,9 +43,11 @@ def training_curves(logs: dict[str, list], path: Path, title: str) -> Path:
 MODE_STYLE = {"fl": ("FL (federated)", "tab:blue"), "dl": ("DL (independent)", "tab:orange")}
 
 
-def band_curves(curves: dict, key: str, ylabel: str, path: Path, title: str) -> Path:
+def band_curves(curves: dict, key: str, ylabel: str, path: Path, title: str,
+                levels: dict[str, dict[str, float]] | None = None) -> Path:
     """Figs 4-5: per warehouse, FL and DL mean over seeds with the 95% band, by episode
-    (c["episode"]: the episode each point ends its moving average at)."""
+    (c["episode"]: the episode each point ends its moving average at); levels: per
+    warehouse, named values drawn as horizontal lines (a heuristic's level)."""
     names = list(curves["fl"])
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.8), squeeze=False)
     for ax, name in zip(axes[0], names):
@@ -55,6 +57,8 @@ def band_curves(curves: dict, key: str, ylabel: str, path: Path, title: str) -> 
             ep = np.asarray(c.get("episode") or np.arange(1, len(m) + 1))
             ax.plot(ep, m, color=colour, label=label)
             ax.fill_between(ep, m - h, m + h, color=colour, alpha=0.2)
+        for label, value in (levels or {}).get(name, {}).items():
+            ax.axhline(value, color="k", linestyle="--", linewidth=1, label=label)
         ax.set(title=name, xlabel="episode", ylabel=ylabel)
         ax.grid(alpha=0.3)
         ax.legend()

@@ -9,15 +9,18 @@ from pathlib import Path
 
 from wms_tools.experiments import plots
 
+#: issue 14's bar where decisions matter: this share below nearest's time-average queue
+HEAVY_BAR = 0.10
+
 FIGURES = {
     "fig4_reward.png": "Fig 4: episode reward (eq 11) over all {episodes}+ training episodes per "
                        "warehouse (moving average over {curve_window} episodes), FL vs DL, "
                        "mean and 95% band over {seeds} seeds; '{profile}' training profile",
     "fig5_queue.png": "Fig 5: mean tasks waiting after each decision per training episode "
                       "(moving average over {curve_window} episodes), FL vs DL, mean and 95% "
-                      "band over {seeds} seeds",
+                      "band over {seeds} seeds; nearest's level as a line",
     "fig6_bounds.png": "Fig 6: time-average tasks waiting of the trained FL and DL policies "
-                       "(sampled actions, {eval_episodes} held-out episodes per seed, 95% CI "
+                       "(deployed, {eval_episodes} held-out episodes per seed, 95% CI "
                        "over seeds) beside fcfs_fastest, nearest (95% CI over episodes), the "
                        "eq 7 bound, the exact M/M/K value, eq 1 and the pooled lower bound "
                        "(time averages too)",
@@ -26,24 +29,58 @@ FIGURES = {
                         "seeds); x: rho >= 1",
     "fig8_dl_grid.png": "Fig 8: the same for the DL policies, on the same colour scale",
 }
+#: the figures of the heavy and mixed sections: <section>_queue.png, <section>_bounds.png
+SECTION_FIGURES = {
+    "queue": "{title}: mean tasks waiting after each decision per training episode of the "
+             "per-robot model (warm start included; moving average over {curve_window} "
+             "episodes), FL vs DL, mean and 95% band over the seeds; nearest's level as a line",
+    "bounds": "{title}: time-average tasks waiting of the deployed FL and DL policies beside "
+              "the heuristics and the queueing values",
+}
+SECTION_TITLES = {"heavy": "Where decisions matter", "mixed": "Mixed fleets"}
+
+
+def _levels(section: dict) -> dict:
+    """nearest's after-decision mean queue per warehouse: the line in the queue curves."""
+    return {name: {"nearest": section["evaluation"]["nearest"][name]["mean"]}
+            for name in section["warehouses"]}
 
 
 def write_outputs(results: dict, out: Path) -> None:
     plan = results["plan"]
-    results["figures"] = {f: c.format(**plan) for f, c in FIGURES.items()}
+    figures = {}
+    if "curves" in results:
+        figures.update({f: c.format(**plan) for f, c in FIGURES.items()})
+    for key, title in SECTION_TITLES.items():
+        if key in results:
+            figures.update({f"{key}_{f}.png": c.format(title=title, **plan)
+                            for f, c in SECTION_FIGURES.items()})
+    results["figures"] = figures
     results["verdict"] = verdict(results)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    title = f"preset {results['preset']}, {plan['seeds']} seeds, commit {results['commit']}"
-    plots.band_curves(results["curves"], "reward", "episode reward", out / "fig4_reward.png",
-                      f"Fig 4: reward, {title}")
-    plots.band_curves(results["curves"], "queue", "mean tasks waiting", out / "fig5_queue.png",
-                      f"Fig 5: queue, {title}")
-    plots.policies_and_bounds(results["evaluation"], results["theory"], out / "fig6_bounds.png",
-                              f"Fig 6: trained policies, heuristics and bounds, {title}")
-    grid = results["grid"]
-    vmax = max(max(max(row) for row in g) for mode in ("fl", "dl") for g in grid[mode].values())
-    plots.rate_grids(grid, "fl", vmax, out / "fig7_fl_grid.png", f"Fig 7: FL, {title}")
-    plots.rate_grids(grid, "dl", vmax, out / "fig8_dl_grid.png", f"Fig 8: DL, {title}")
+    if "curves" in results:
+        title = f"preset {results['preset']}, {plan['seeds']} seeds, commit {results['commit']}"
+        plots.band_curves(results["curves"], "reward", "episode reward",
+                          out / "fig4_reward.png", f"Fig 4: reward, {title}")
+        plots.band_curves(results["curves"], "queue", "mean tasks waiting",
+                          out / "fig5_queue.png", f"Fig 5: queue, {title}", _levels(results))
+        plots.policies_and_bounds(results["evaluation"], results["theory"],
+                                  out / "fig6_bounds.png",
+                                  f"Fig 6: trained policies, heuristics and bounds, {title}")
+        grid = results["grid"]
+        vmax = max(max(max(row) for row in g) for mode in ("fl", "dl")
+                   for g in grid[mode].values())
+        plots.rate_grids(grid, "fl", vmax, out / "fig7_fl_grid.png", f"Fig 7: FL, {title}")
+        plots.rate_grids(grid, "dl", vmax, out / "fig8_dl_grid.png", f"Fig 8: DL, {title}")
+    for key, name in SECTION_TITLES.items():
+        if key in results:
+            sec = results[key]
+            title = (f"{name}, preset {sec['preset']}, {sec['training']['runs']} runs, "
+                     f"commit {results['commit']}")
+            plots.band_curves(sec["curves"], "queue", "mean tasks waiting",
+                              out / f"{key}_queue.png", title, _levels(sec))
+            plots.policies_and_bounds(sec["evaluation"], sec["theory"],
+                                      out / f"{key}_bounds.png", title)
     (out / "RESULTS.md").write_text(markdown(results))
 
 
@@ -65,59 +102,83 @@ def half_width(x: dict) -> float:
 
 def verdict(results: dict) -> list[str]:
     """Plain sentences, computed from the numbers."""
-    ev = results["evaluation"]
     lines = []
-    for name in results["warehouses"]:
-        fl, dl = ev["fl"][name], ev["dl"][name]
-        q = results["quality"][name]
-        best = q["best_heuristic"]
-        pr = results["paired"][name]
-        paired = _reading(pr["reward"]["fl_minus_dl"], pr["queue"]["fl_minus_dl"])
-        no_worse = [label for key, label in (("fl", "FL"), ("fl_greedy", "FL greedy"),
-                                             ("dl", "DL"), ("dl_greedy", "DL greedy"))
-                    if q[key]["no_worse"]]
-        lines.append(
-            f"{name}: evaluation FL {_pm(fl)} vs DL {_pm(dl)} "
-            f"({_compared(fl, dl)}); paired "
-            f"over seeds, end of training: {paired}"
-            f"; best heuristic {best} {q['best_heuristic_mean']:.3f}: no worse than it: "
-            f"{', '.join(no_worse) or 'none of the trained policies'}.")
-    grid = results["grid"]
-    wins = sum(f < d for name in results["warehouses"]
-               for rf, rd in zip(grid["fl"][name], grid["dl"][name]) for f, d in zip(rf, rd))
-    total = len(results["warehouses"]) * len(grid["rates_per_min"]) ** 2
-    lines.append(f"Off the training rates (Figs 7-8): FL's queue below DL's at {wins} of "
-                 f"{total} grid points.")
-    o = results["optimum"]
-    b = o["best_heuristic"]
-    lines.append(f"Small instance: PPO {o['ppo']['gap']:+.2%} from the optimum "
-                 f"({o['ppo']['mean']:.4f} +- {o['ppo']['ci95']:.4f} vs {o['optimal']:.4f}); "
-                 f"best heuristic {b['name']} {b['gap']:+.2%}.")
-    mixed = results["per_robot"]["mixed_fleets"]["evaluation"]
-    for name in mixed["fl"]:
-        fl, dl = mixed["fl"][name], mixed["dl"][name]
-        lines.append(f"Mixed fleets, {name}: per-robot FL {_pm(fl)} vs DL {_pm(dl)} "
-                     f"({_compared(fl, dl)}); nearest {_pm(mixed['nearest'][name])}.")
+    if "evaluation" in results:
+        ev = results["evaluation"]
+        for name in results["warehouses"]:
+            fl, dl = ev["fl"][name], ev["dl"][name]
+            pr = results["paired"][name]
+            paired = _reading(pr["reward"]["fl_minus_dl"], pr["queue"]["fl_minus_dl"])
+            lines.append(f"{name}: evaluation FL {_pm(fl)} vs DL {_pm(dl)} "
+                         f"({_compared(fl, dl)}); paired over seeds, end of training: "
+                         f"{paired}; {_no_worse_line(results['quality'][name])}.")
+        grid = results["grid"]
+        wins = sum(f < d for name in results["warehouses"]
+                   for rf, rd in zip(grid["fl"][name], grid["dl"][name])
+                   for f, d in zip(rf, rd))
+        total = len(results["warehouses"]) * len(grid["rates_per_min"]) ** 2
+        lines.append(f"Off the training rates (Figs 7-8): FL's queue below DL's at {wins} of "
+                     f"{total} grid points.")
+        o = results["optimum"]
+        b = o["best_heuristic"]
+        lines.append(f"Small instance: PPO {o['ppo']['gap']:+.2%} from the optimum "
+                     f"({o['ppo']['mean']:.4f} +- {o['ppo']['ci95']:.4f} vs "
+                     f"{o['optimal']:.4f}); best heuristic {b['name']} {b['gap']:+.2%}.")
+    if "per_robot_paper" in results:
+        sec = results["per_robot_paper"]
+        for name in sec["warehouses"]:
+            lines.append(f"Paper rates, per-robot model, {name}: "
+                         f"{_no_worse_line(sec['quality'][name])}.")
+    if "heavy" in results:
+        sec = results["heavy"]
+        for name in sec["warehouses"]:
+            q = sec["quality"][name]
+            met = [label for key, label in MODE_LABELS if key in q and q[key]["below_bar"]
+                   and q[key]["every_seed_below_bar"]]
+            lines.append(f"Heavy load, {name}: at least {HEAVY_BAR:.0%} below nearest "
+                         f"({q['nearest_mean']:.3f}) with the CI and every seed: "
+                         f"{'; '.join(met) or 'none'}; {_no_worse_line(q)}.")
+        for name, rows in sec.get("robustness", {}).items():
+            if not isinstance(rows, list):
+                continue
+            bad = [f"x{r['factor']:g} {m.upper()}" for r in rows for m in ("fl", "dl")
+                   if m in r and not r[m]["no_worse"]]
+            lines.append(f"Heavy load, {name}, off the training rates and seeds: deployed "
+                         f"no worse than nearest at every rate: "
+                         f"{'yes' if not bad else 'no (' + ', '.join(bad) + ')'}.")
+    if "mixed" in results:
+        sec = results["mixed"]
+        for name in sec["warehouses"]:
+            fl, dl = sec["evaluation"]["fl"][name], sec["evaluation"]["dl"][name]
+            lines.append(f"Mixed fleets, {name} ({sec['fleets'][name]} robots): per-robot FL "
+                         f"{_pm(fl)} vs DL {_pm(dl)} ({_compared(fl, dl)}); nearest "
+                         f"{_pm(sec['evaluation']['nearest'][name])}; "
+                         f"{_no_worse_line(sec['quality'][name])}.")
     return lines
 
 
-def _paired_section(results: dict) -> list[str]:
-    pr = results.get("paired")
+def _no_worse_line(q: dict) -> str:
+    ok = [label for key, label in MODE_LABELS if key in q and q[key]["no_worse"]]
+    return f"no worse than nearest ({q['measure']}): {'; '.join(ok) or 'none'}"
+
+
+def _paired_section(section: dict) -> list[str]:
+    pr = section.get("paired")
     if not pr:
         return []
-    out = ["## The paper's claims, paired over seeds", "",
+    out = ["### FL against DL, paired over seeds", "",
            f"Seed s's FL run against seed s's DL run (same initial model, same training "
            f"seeds); {pr['tail']}; FL - DL, mean +- 95% CI over {len(pr['seeds'])} seeds. "
            "Figs 4-5 claim FL converges to a higher reward and a lower queue.", "",
            "| warehouse | reward FL - DL | queue FL - DL | reading |", "|---|---|---|---|"]
-    for name in results["warehouses"]:
+    for name in section["warehouses"]:
         r, q = pr[name]["reward"]["fl_minus_dl"], pr[name]["queue"]["fl_minus_dl"]
         out.append(f"| {name} | {_pm(r)} | {_pm(q)} | {_reading(r, q)} |")
-    ev, th = results["evaluation"], results["theory"]
+    ev, th = section["evaluation"], section["theory"]
     out += ["", "Fig 6 claims the trained policies stay below the eq 7 bound (time averages):",
             "", "| warehouse | eq 7 bound | FL time average | DL time average |",
             "|---|---|---|---|"]
-    for name in results["warehouses"]:
+    for name in section["warehouses"]:
         cells = []
         for mode in ("fl", "dl"):
             t = ev[mode][name].get("time_avg_queue")
@@ -136,28 +197,69 @@ def _reading(r: dict, q: dict) -> str:
     return f"reward: {side(r, True)}; queue: {side(q, False)}"
 
 
-def _quality_section(results: dict) -> list[str]:
-    qual = results.get("quality")
+def _quality_section(section: dict) -> list[str]:
+    qual = section.get("quality")
     if not qual:
         return []
-    out = ["## Against the best heuristic, and the headroom", "",
-           "Trained policy minus the best heuristic (after decision, the same held-out "
-           "episodes), mean +- 95% CI over seeds; 'no worse' if the interval reaches 0 or "
-           "below. Gap closed: (best heuristic - policy) / (best heuristic - rollout "
-           "reference); 1 = as good as the reference, 0 = the heuristic, < 0 worse; '-' "
-           "where the reference is not below the heuristic by more than its CI (no gap "
-           "to close).", "",
-           "| warehouse | best heuristic | policy | minus best | no worse | gap closed |",
-           "|---|---|---|---|---|---|"]
-    for name in results["warehouses"]:
+    out = ["### Against nearest, every seed", "",
+           "Trained policy minus `nearest`, time-average queue on the same held-out "
+           "episodes (paired), mean +- 95% CI over seeds, the worst seed beside it; 'no "
+           "worse' if the interval reaches 0 or below; 'bar' if the interval's upper end and "
+           f"the worst seed are both more than {HEAVY_BAR:.0%} of nearest's queue below it. "
+           "Gap closed: (nearest - policy) / (nearest - rollout reference); '-' where the "
+           "reference is not below nearest by more than its CI.", "",
+           "| warehouse | nearest | policy | minus nearest | relative | worst seed | no worse "
+           "| bar | gap closed |", "|---|---|---|---|---|---|---|---|---|"]
+    for name in section["warehouses"]:
         row = qual[name]
-        for key, label in POLICY_ROWS[:4]:
+        for key, label in MODE_LABELS:
+            if key not in row:
+                continue
             r = row[key]
             gap = r.get("gap_closed")
-            out.append(f"| {name} | {row['best_heuristic']} {row['best_heuristic_mean']:.3f} | "
-                       f"{label} | {_pm(r['minus_best'])} | "
-                       f"{'yes' if r['no_worse'] else 'no'} | "
+            out.append(f"| {name} | {row['nearest_mean']:.3f} | {label} | "
+                       f"{_pm(r['minus_nearest'])} | {r['relative']:+.1%} | "
+                       f"{r['worst_seed']:+.3f} | {'yes' if r['no_worse'] else 'no'} | "
+                       f"{'yes' if r['below_bar'] and r['every_seed_below_bar'] else 'no'} | "
                        f"{'-' if gap is None else f'{gap:.2f}'} |")
+    return out + [""]
+
+
+def _convergence_section(section: dict) -> list[str]:
+    conv = section.get("training", {}).get("converged")
+    if not conv:
+        return []
+    out = ["### Converged?", "", "Mean queue of the last tenth of the training episodes "
+           "minus the tenth before the last 20%, paired over seeds: flat if the change is "
+           "under 5% of the level, or within a CI that is itself under 10% of it.", "",
+           "| warehouse | mode | change | flat |",
+           "|---|---|---|---|"]
+    for mode, rows in conv.items():
+        for name, r in rows.items():
+            out.append(f"| {name} | {mode.upper()} | {_pm(r['last_minus_before'])} | "
+                       f"{'yes' if r['flat'] else 'no'} |")
+    return out + [""]
+
+
+def _robustness_section(section: dict) -> list[str]:
+    rob = section.get("robustness")
+    if not rob:
+        return []
+    out = ["### Off the training point", "",
+           f"The deployed policies on engine seeds never used (evaluation seed "
+           f"{rob['eval_seed']}) at arrival rates never trained on (x the training rates; "
+           "the largest gives nearest rho 0.95), minus nearest on the same episodes, time "
+           "average, mean +- 95% CI over seeds, the worst seed in brackets.", "",
+           "| warehouse | rate x | rho | nearest | FL - nearest | DL - nearest |",
+           "|---|---|---|---|---|---|"]
+    for name, rows in rob.items():
+        if not isinstance(rows, list):
+            continue
+        for r in rows:
+            cells = [f"{_pm(r[m]['minus_nearest'])} [{r[m]['worst_seed']:+.3f}]"
+                     if m in r else "-" for m in ("fl", "dl")]
+            out.append(f"| {name} | {r['factor']:g} | {r['rho']:.3f} | {r['nearest']:.3f} | "
+                       f"{cells[0]} | {cells[1]} |")
     return out + [""]
 
 
@@ -166,39 +268,33 @@ def _pm(x: dict) -> str:
     return f"{x['mean']:.3f}" + ("" if h is None or h != h else f" +- {h:.3f}")
 
 
-POLICY_ROWS = (("fl", "FL, sampled actions"), ("fl_greedy", "FL, most probable action"),
-               ("dl", "DL, sampled actions"), ("dl_greedy", "DL, most probable action"),
-               ("fcfs_fastest", "fcfs_fastest"), ("nearest", "nearest"),
-               ("rollout", "rollout reference (not learned)"))
+#: the trained policies of every section (wms_scheduler.acting: deployed, sampled, most
+#: probable), then the heuristics and the reference
+MODE_LABELS = (("fl", "FL, deployed"), ("fl_sampled", "FL, sampled actions"),
+               ("fl_most_probable", "FL, most probable action"), ("dl", "DL, deployed"),
+               ("dl_sampled", "DL, sampled actions"),
+               ("dl_most_probable", "DL, most probable action"))
+POLICY_ROWS = MODE_LABELS + (("fcfs_fastest", "fcfs_fastest"), ("nearest", "nearest"),
+                             ("rollout", "rollout reference (not learned)"))
 
 
 def _cell(x: dict | None) -> str:
     return "-" if x is None else _pm(x)
 
 
-def markdown(results: dict) -> str:
-    plan, ev, th = results["plan"], results["evaluation"], results["theory"]
-    tr = results.get("training", {})
-    out = [f"# Results: preset {results['preset']}", "",
-           f"Generated by `./wms reproduce` from results.json. Commit {results['commit']}; "
-           f"{plan['seeds']} seeds; {tr.get('main_episodes', '?')} training episodes of "
-           f"720 slots per warehouse, FL and DL ({tr.get('main_updates', '?')} PPO updates of "
-           f"{plan['envs']} parallel copies x {plan['rollout_steps']} steps, profile "
-           f"'{plan['profile']}'); FL with Omega = {plan['omega']}, M-bar = {plan['m_bar']}; "
-           f"{tr.get('env_steps', 0) / 1e6:.0f}M env steps in all; training "
-           f"{results['train_wall_s']:.0f} s, all {results['wall_s']:.0f} s."
-           + (f" Tables and figures rewritten from results.json by commit "
-              f"{results['report_commit']} (`./wms reproduce --report-only`)."
-              if results.get("report_commit") else ""), "",
-           "Held-out episodes. Three measures: *after decision*, tasks waiting right after "
+def _tables(section: dict, episodes: int) -> list[str]:
+    """A table per warehouse: every policy's three measures, the queueing values."""
+    ev, th = section["evaluation"], section["theory"]
+    out = ["Held-out episodes. Three measures: *after decision*, tasks waiting right after "
            "each slot's decision (eq 10's Q, what the reward sees); *time average*, tasks "
            "waiting averaged over time (what Little's law, eq 1, eq 7 and the CTMC describe: "
            "the bounds are compared with this column only); *wait*, seconds from arrival to "
            "dispatch. FL and DL: mean over seeds +- 95% CI over seeds (each seed's policy over "
-           f"{plan['eval_episodes']} episodes); heuristics and the rollout reference: +- 95% "
-           "CI over episodes.", ""]
-    for name in results["warehouses"]:
-        out += [f"## {name} (rho {th[name]['rho']:.3f})", "",
+           f"{episodes} episodes); heuristics and the rollout reference: +- 95% CI over "
+           "episodes. *Deployed*: the most probable action made work-conserving "
+           "(wms_scheduler/acting.py).", ""]
+    for name in section["warehouses"]:
+        out += [f"#### {name} (rho {th[name]['rho']:.3f})", "",
                 "| policy or bound | after decision | time average | wait [s] |",
                 "|---|---|---|---|"]
         for key, label in POLICY_ROWS:
@@ -211,45 +307,72 @@ def markdown(results: dict) -> str:
                            ("pooled_lq_lower", "pooled-server lower bound")):
             out.append(f"| {label} | - | {th[name][key]:.3f} | - |")
         out.append("")
-    out += _paired_section(results) + _quality_section(results)
-    out += ["## Ablation: Omega (local epochs) and M-bar (warehouses per round)", "",
-            f"Trained on {plan['ablation_episodes']} episodes per warehouse (the main "
-            "setting's row too), mean queue after decision, sampled actions.", "",
-            "| Omega | M-bar | seeds | " + " | ".join(results["warehouses"]) + " |",
-            "|---|---|---|" + "---|" * len(results["warehouses"])]
-    for row in results["ablation"]:
-        out.append(f"| {row['omega']} | {row['m_bar']} | {row['seeds']} | "
-                   + " | ".join(_pm(row["queue"][n]) for n in results["warehouses"]) + " |")
-    pr = results["per_robot"]
-    mixed = pr["mixed_fleets"]
-    out += ["", "## Past the paper: one model for any fleet size", "",
-            "A per-robot agent (`--network per_robot --observation per_robot`: weights shared "
-            "over robots, so its shapes do not depend on the fleet size) on "
-            "config/mixed_fleets.yaml, whose warehouses federate although their fleets differ; "
-            f"{plan['per_robot_seeds']} seed(s), {plan['per_robot_episodes']} training "
-            "episodes per warehouse (less than a tenth of the main budget: its network "
-            "costs about 8x the MLP's per step).", "",
-            "| warehouse | robots | rho | FL per-robot | DL per-robot | fcfs_fastest | nearest |",
-            "|---|---|---|---|---|---|---|"]
-    for name, k in mixed["fleets"].items():
-        e = mixed["evaluation"]
-        out.append(f"| {name} | {k} | {mixed['theory'][name]['rho']:.3f} | {_pm(e['fl'][name])} "
-                   f"| {_pm(e['dl'][name])} | {_pm(e['fcfs_fastest'][name])} "
-                   f"| {_pm(e['nearest'][name])} |")
-    out += ["", "On the paper's warehouses, the per-robot model federated beside the paper's "
-            "fixed-size model (FL):", "",
-            "| warehouse | FL per-robot | FL fixed-size (MLP) |", "|---|---|---|"]
-    for name in results["warehouses"]:
-        out.append(f"| {name} | {_pm(pr['paper_fl']['fl'][name])} | {_pm(ev['fl'][name])} |")
-    o = results["optimum"]
-    out += ["", "## PPO against the optimum (config/small.yaml, exponential service)", "",
-            "| policy | mean queue | gap to the optimum |", "|---|---|---|",
-            f"| optimal (`./wms optimal`, exact) | {o['optimal']:.4f} | - |"]
-    for name, q in o["heuristics"].items():
-        if q is not None:
-            out.append(f"| {name} (exact) | {q:.4f} | {q / o['optimal'] - 1:+.2%} |")
-    out += [f"| PPO, {o['ppo']['updates']} updates (simulated, 95% CI) | {_pm(o['ppo'])} | "
-            f"{o['ppo']['gap']:+.2%} |", "", "## What the evidence says", "",
-            *(f"- {v}" for v in results["verdict"]), "",
+    return out
+
+
+def _section_md(section: dict, episodes: int) -> list[str]:
+    tr = section["training"]
+    out = [f"Preset {section['preset']}, network {section['network']}, warm start "
+           f"{section.get('warm_start') or 'none'}; {tr['runs']} training runs (FL and DL), "
+           f"{tr['episodes']} episodes of 720 slots per warehouse ({tr['updates']} PPO "
+           f"updates after the warm start), {tr['wall_s']:.0f} s of training in all.", ""]
+    return (out + _tables(section, episodes) + _paired_section(section)
+            + _quality_section(section) + _convergence_section(section)
+            + _robustness_section(section))
+
+
+def markdown(results: dict) -> str:
+    plan = results["plan"]
+    out = [f"# Results: {', '.join(results.get('sections', ['paper']))}", "",
+           f"Generated by `./wms reproduce` from results.json. Commit {results['commit']}; "
+           f"training {results['train_wall_s']:.0f} s, all {results['wall_s']:.0f} s."
+           + (f" Tables and figures rewritten from results.json by commit "
+              f"{results['report_commit']} (`./wms reproduce --report-only`)."
+              if results.get("report_commit") else ""), ""]
+    if "evaluation" in results:
+        tr = results["training"]
+        out += [f"## The paper's experiments: preset {results['preset']}", "",
+                f"{plan['seeds']} seeds; {tr.get('episodes', '?')} training episodes of "
+                f"720 slots per warehouse, FL and DL ({tr.get('updates', '?')} PPO updates "
+                f"of {plan['envs']} parallel copies x {plan['rollout_steps']} steps, profile "
+                f"'{plan['profile']}'); FL with Omega = {plan['omega']}, M-bar = "
+                f"{plan['m_bar']}; {tr.get('env_steps', 0) / 1e6:.0f}M env steps in all "
+                "sections.", ""]
+        out += (_tables(results, plan["eval_episodes"]) + _paired_section(results)
+                + _quality_section(results) + _convergence_section(results))
+        out += ["### Ablation: Omega (local epochs) and M-bar (warehouses per round)", "",
+                f"Trained on {plan['ablation_episodes']} episodes per warehouse (the main "
+                "setting's row too), mean queue after decision, deployed.", "",
+                "| Omega | M-bar | seeds | " + " | ".join(results["warehouses"]) + " |",
+                "|---|---|---|" + "---|" * len(results["warehouses"])]
+        for row in results["ablation"]:
+            out.append(f"| {row['omega']} | {row['m_bar']} | {row['seeds']} | "
+                       + " | ".join(_pm(row["queue"][n]) for n in results["warehouses"])
+                       + " |")
+        out.append("")
+    if "per_robot_paper" in results:
+        out += ["## The per-robot model at the paper's rates", ""]
+        out += _section_md(results["per_robot_paper"], plan["eval_episodes"])
+    if "heavy" in results:
+        out += [f"## {SECTION_TITLES['heavy']}: preset {results['heavy']['preset']}", ""]
+        out += _section_md(results["heavy"], plan["eval_episodes"])
+    if "mixed" in results:
+        sec = results["mixed"]
+        out += [f"## {SECTION_TITLES['mixed']}: one model for fleets of "
+                f"{', '.join(str(k) for k in sec['fleets'].values())} robots", "",
+                "The per-robot agent's shapes do not depend on the fleet size, so warehouses "
+                "whose fleets differ federate (config/mixed_fleets.yaml).", ""]
+        out += _section_md(sec, plan["eval_episodes"])
+    if "optimum" in results:
+        o = results["optimum"]
+        out += ["## PPO against the optimum (config/small.yaml, exponential service)", "",
+                "| policy | mean queue | gap to the optimum |", "|---|---|---|",
+                f"| optimal (`./wms optimal`, exact) | {o['optimal']:.4f} | - |"]
+        for name, q in o["heuristics"].items():
+            if q is not None:
+                out.append(f"| {name} (exact) | {q:.4f} | {q / o['optimal'] - 1:+.2%} |")
+        out += [f"| PPO, {o['ppo']['updates']} updates (simulated, 95% CI) | "
+                f"{_pm(o['ppo'])} | {o['ppo']['gap']:+.2%} |", ""]
+    out += ["## What the evidence says", "", *(f"- {v}" for v in results["verdict"]), "",
             "## Figures", "", *(f"- `{f}`: {c}" for f, c in results["figures"].items()), ""]
     return "\n".join(out)

@@ -17,15 +17,20 @@ import subprocess
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from sim_warehouse.config import load_preset
 from sim_warehouse.stats import mean_ci
 from sim_warehouse.theory import warehouse_analysis
-from wms_tools.experiments.report import half_width
+from wms_tools.experiments.report import HEAVY_BAR, half_width
 
 GRID = tuple(range(1, 7))   # lambda_I and lambda_O per minute, Figs 7-8
+#: paper: the paper's experiments on --preset (Table I model, ablation, grid, optimum, the
+#: per-robot model beside); heavy: the per-robot model where decisions matter; mixed: the
+#: per-robot model federating fleets of 6, 10 and 14 robots
+SECTIONS = ("paper", "heavy", "mixed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,8 +47,17 @@ class Plan:
     ablation: tuple = ((4, 3), (1, 1))   # (Omega, M-bar) besides the main one
     ablation_seeds: int = 2
     ablation_episodes: int = 1000        # a fifth of the budget: the ablation compares
-    per_robot_seeds: int = 1   # the shared-weights agent: mixed fleets, and paper beside MLP
-    per_robot_episodes: int = 400        # its network costs about 8x the MLP's per step
+    per_robot_seeds: int = 5   # the shared-weights agent: mixed fleets, paper beside MLP
+    per_robot_episodes: int = 1000       # warm-started: flat over its last 20% (README)
+    heavy_preset: str = "paper_heavy"    # where decisions matter (rho 0.875)
+    heavy_seeds: int = 5
+    heavy_episodes: int = 1500           # per warehouse, the imitation's included
+    warm_start: str = "nearest"          # the per-robot agents imitate it before PPO
+    warm_start_iterations: int = 12      # its DAgger iterations (ImitationConfig)
+    rate_factors: tuple = (0.5, 0.75, 1.0)   # robustness: x the training rates, and the
+    #                                       rate at which nearest's warehouse has rho 0.95
+    robust_rho: float = 0.95
+    sections: tuple = SECTIONS
     reference: bool = True     # the rollout policy (wms_scheduler.rollout) beside them
     curve_window: int = 250    # Figs 4-5: moving average over this many episodes
     curve_stride: int = 10     # and one point every this many
@@ -51,55 +65,58 @@ class Plan:
     optimum_copies: int = 1024  # evaluation: copies x slots (after a warm-up of slots / 6)
     optimum_slots: int = 1800
 
-    def updates(self, episodes: int, episode_slots: int, omega: int = 1) -> int:
+    def updates(self, episodes: int, episode_slots: int, omega: int = 1,
+                other_slots: int = 0) -> int:
         """PPO updates per warehouse for at least `episodes` whole episodes (each copy
-        runs whole episodes; a multiple of omega, so FL runs whole rounds)."""
-        slots = -(-episodes // self.envs) * episode_slots    # per copy
+        runs whole episodes; a multiple of omega, so FL runs whole rounds), of which
+        other_slots per copy are run before PPO (the warm start's)."""
+        slots = -(-episodes // self.envs) * episode_slots - other_slots    # per copy
         rounds = -(-slots // (self.rollout_steps * omega))
         return max(1, rounds) * omega
 
 
 QUICK = Plan(seeds=2, episodes=8, envs=8, rollout_steps=64, eval_episodes=6, grid_episodes=1,
              ablation=((2, 3), (1, 1)), ablation_seeds=1, ablation_episodes=4,
-             per_robot_seeds=1, per_robot_episodes=4, curve_window=2, curve_stride=1,
+             per_robot_seeds=1, per_robot_episodes=4, heavy_seeds=2, heavy_episodes=8,
+             warm_start_iterations=2, curve_window=2, curve_stride=1,
              optimum_updates=10, optimum_copies=64, optimum_slots=600)
 
 MIXED = "mixed_fleets"   # config/mixed_fleets.yaml: 6, 10 and 14 robots
 
 
 def train_job(preset: str, mode: str, seed: int, plan: Plan, omega: int, m_bar: int,
-              out: Path, network: str = "mlp", episodes: int | None = None) -> dict:
-    """One training run of all warehouses (a separate process): saves the checkpoints
-    under `out` and returns the per-episode logs. network "per_robot" observes
-    "per_robot" too (weights shared over robots: any fleet size)."""
+              out: Path, network: str = "mlp", episodes: int | None = None,
+              warm_start: str | None = None, warm_start_iterations: int = 12) -> dict:
+    """One training run of all warehouses (a separate process, wms_scheduler.training's
+    driver): saves the checkpoints under `out` and returns the per-episode logs. network
+    "per_robot" observes "per_robot" too (weights shared over robots: any fleet size).
+    warm_start: a heuristic the agents imitate first (wms_scheduler.imitation's defaults)."""
     import torch
 
     from fed_server.rounds import FedConfig
-    from wms_scheduler.federated import FederatedTrainer
-    from wms_scheduler.trainer import PROFILES, learners_for
+    from wms_scheduler.imitation import ImitationConfig
+    from wms_scheduler.trainer import PROFILES
+    from wms_scheduler.training import TrainingRun, train
 
     torch.set_num_threads(1)
     start = time.monotonic()
-    ppo = PROFILES[plan.profile].ppo(seed=seed, rollout_steps=plan.rollout_steps,
-                                     network=network)
+    # the per-robot network has a profile of its own (trainer.PROFILES)
+    profile = PROFILES[network if network in PROFILES else plan.profile]
+    ppo = profile.ppo(seed=seed, rollout_steps=plan.rollout_steps)
     observation = "per_robot" if network == "per_robot" else "paper"
     configs = load_preset(preset)
+    imitation = (ImitationConfig(teacher=warm_start, iterations=warm_start_iterations)
+                 if warm_start else None)
+    # the imitation's slots are part of the budget
     updates = plan.updates(plan.episodes if episodes is None else episodes,
-                           configs[0].episode_slots, omega)
-    learners = learners_for(configs, plan.envs, seed, ppo, observation)
-    if mode == "fl":
-        fed = FederatedTrainer(learners, FedConfig(m_bar=m_bar, local_epochs=omega, seed=seed),
-                               init_seed=seed)
-        for _ in range(updates // omega):
-            fed.round()
-    else:
-        for _ in range(updates):
-            for ln in learners:
-                ln.rollout_and_update()
-    for ln in learners:
-        ln.save(out / ln.config.name / "checkpoint.pt")
+                           configs[0].episode_slots, omega,
+                           imitation.iterations * imitation.steps if imitation else 0)
+    run = TrainingRun(configs, ppo, plan.envs, seed, observation, mode=mode,
+                      fed=FedConfig(m_bar=m_bar, local_epochs=omega, seed=seed),
+                      updates=updates, warm_start=imitation)
+    learners, _, _ = train(run, out, checkpoint_every=0)
     return {"preset": preset, "network": network, "mode": mode, "seed": seed, "omega": omega,
-            "m_bar": m_bar, "dir": str(out), "updates": updates,
+            "m_bar": m_bar, "dir": str(out), "updates": updates, "warm_start": warm_start,
             "episodes": min(ln.episodes for ln in learners),
             "env_steps": sum(ln.agent.steps for ln in learners),
             "wall_s": time.monotonic() - start,
@@ -112,7 +129,7 @@ def optimum_job(plan: Plan, out: Path) -> dict:
 
     from wms_scheduler import optimal as opt
     from wms_scheduler.ppo import PPOConfig
-    from wms_scheduler.trainer import WarehouseLearner
+    from wms_scheduler.trainer import WarehouseLearner, checkpoint_path
 
     torch.set_num_threads(1)
     start = time.monotonic()
@@ -122,21 +139,21 @@ def optimum_job(plan: Plan, out: Path) -> dict:
     learner.agent.total_updates = plan.optimum_updates   # the annealing's horizon
     for _ in range(plan.optimum_updates):
         learner.rollout_and_update()
-    learner.save(out / cfg.name / "checkpoint.pt")
+    learner.save(checkpoint_path(out, cfg))
     return {"mode": "optimum", "dir": str(out), "wall_s": time.monotonic() - start}
 
 
 def _optimum(job: dict, plan: Plan) -> dict:
     """./wms optimal's exact values beside PPO's mean queue (long runs from empty)."""
     from wms_scheduler import optimal as opt
-    from wms_scheduler.evaluation import resolve_policies
+    from wms_scheduler.policy_spec import resolve
     from wms_scheduler.runner import run_policy
     from wms_scheduler.trainer import EVAL_SEED_BASE
     from wms_tools.experiments.optimum import optimum
 
     configs = load_preset("small")
     exact = optimum(configs[0], opt.DEFAULT_Q_MAX)
-    (policy,), _ = resolve_policies(job["dir"], configs)   # most probable action
+    (policy,), _ = resolve(job["dir"], configs, acting="most_probable")
     summary, _ = run_policy(configs * plan.optimum_copies, policy, plan.optimum_slots,
                             EVAL_SEED_BASE, warmup=plan.optimum_slots // 6)
     mean, half = mean_ci(summary.mean_queue)
@@ -154,59 +171,155 @@ def _episodes(learner) -> dict:
             "queue": [e.mean_queue for e in learner.log]}
 
 
+class Job(NamedTuple):
+    """One training run of a preset's warehouses."""
+
+    preset: str
+    network: str
+    mode: str
+    seed: int
+    omega: int
+    m_bar: int
+    episodes: int
+    warm_start: str | None
+
+    @property
+    def dir_name(self) -> str:
+        start = f"_warm_{self.warm_start}" if self.warm_start else ""
+        return (f"{self.preset}_{self.network}_{self.mode}_omega{self.omega}_mbar{self.m_bar}"
+                f"{start}_seed{self.seed}")
+
+
+def plan_jobs(preset: str, plan: Plan) -> list[Job]:
+    """Every training run of the plan's sections, the longest first (so the pool's workers
+    end together)."""
+    om, mb, ws = plan.omega, plan.m_bar, plan.warm_start or None
+    modes = ("dl", "fl")
+    jobs: list[Job] = []
+    if "paper" in plan.sections:
+        jobs += [Job(preset, "mlp", m, s, om, mb, plan.episodes, None)
+                 for m in modes for s in range(plan.seeds)]
+        jobs += [Job(preset, "mlp", "fl", s, o, b, plan.ablation_episodes, None)
+                 for o, b in plan.ablation for s in range(plan.ablation_seeds)]
+        jobs += [Job(preset, "per_robot", m, s, om, mb, plan.per_robot_episodes, ws)
+                 for m in modes for s in range(plan.per_robot_seeds)]
+    if "heavy" in plan.sections:
+        jobs += [Job(plan.heavy_preset, "per_robot", m, s, om, mb, plan.heavy_episodes, ws)
+                 for m in modes for s in range(plan.heavy_seeds)]
+    if "mixed" in plan.sections:
+        jobs += [Job(MIXED, "per_robot", m, s, om, mb, plan.per_robot_episodes, ws)
+                 for m in modes for s in range(plan.per_robot_seeds)]
+    # a per-robot step costs several MLP steps
+    return sorted(jobs, key=lambda j: -j.episodes * (5 if j.network == "per_robot" else 1))
+
+
 def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
-    """Train, evaluate, and return the results (figures and RESULTS.md come from them)."""
+    """Train, evaluate, and return the results (figures and RESULTS.md come from them).
+    progress(done, total, eta_s) after each finished training run."""
     import torch
 
     # one thread: these networks are small, and torch's thread pool spinning against the
     # training processes made the evaluation 30x slower
     torch.set_num_threads(1)
     started = time.monotonic()
-    om, mb = plan.omega, plan.m_bar
-    jobs = [(preset, "mlp", mode, s, om, mb, plan.episodes) for mode in ("dl", "fl")
-            for s in range(plan.seeds)]
-    jobs += [(preset, "mlp", "fl", s, o, m, plan.ablation_episodes) for o, m in plan.ablation
-             for s in range(plan.ablation_seeds)]
-    jobs += [(MIXED, "per_robot", mode, s, om, mb, plan.per_robot_episodes)
-             for mode in ("dl", "fl") for s in range(plan.per_robot_seeds)]
-    jobs += [(preset, "per_robot", "fl", s, om, mb, plan.per_robot_episodes)
-             for s in range(plan.per_robot_seeds)]
-    # the longest first, so the pool's two workers end together
-    jobs.sort(key=lambda j: -j[-1] * (5 if j[1] == "per_robot" else 1))
+    jobs = plan_jobs(preset, plan)
     done = []
-    workers = min(len(jobs), max(1, len(os.sched_getaffinity(0))))
+    workers = min(len(jobs) + 1, max(1, len(os.sched_getaffinity(0))))
     with ProcessPoolExecutor(workers) as pool:
-        futures = [pool.submit(optimum_job, plan, out / "models" / "small_optimum")]
-        futures += [pool.submit(train_job, pre, mode, s, plan, o, m, out / "models" /
-                                f"{pre}_{net}_{mode}_omega{o}_mbar{m}_seed{s}", net, ep)
-                    for pre, net, mode, s, o, m, ep in jobs]
+        futures = []
+        if "paper" in plan.sections:
+            futures.append(pool.submit(optimum_job, plan, out / "models" / "small_optimum"))
+        futures += [pool.submit(train_job, j.preset, j.mode, j.seed, plan, j.omega, j.m_bar,
+                                out / "models" / j.dir_name, j.network, j.episodes,
+                                j.warm_start, plan.warm_start_iterations) for j in jobs]
         for f in as_completed(futures):
             done.append(f.result())
             if progress:
-                progress(len(done), len(futures))
+                elapsed = time.monotonic() - started
+                progress(len(done), len(futures),
+                         elapsed / len(done) * (len(futures) - len(done)))
     train_s = time.monotonic() - started
     configs = load_preset(preset)
-    results = {"preset": preset, "plan": dataclasses.asdict(plan), "commit": _commit(),
-               "train_wall_s": train_s, "warehouses": [c.name for c in configs],
-               "theory": {c.name: _theory(c) for c in configs}}
-    (optimum,) = [j for j in done if j["mode"] == "optimum"]
+    results: dict = {"preset": preset, "plan": dataclasses.asdict(plan), "commit": _commit(),
+                     "train_wall_s": train_s, "sections": list(plan.sections),
+                     "warehouses": [c.name for c in configs]}
+    optimum = [j for j in done if j["mode"] == "optimum"]
     done = [j for j in done if j["mode"] != "optimum"]
-    paper = [j for j in done if j["preset"] == preset and j["network"] == "mlp"]
-    main = [j for j in paper if (j["omega"], j["m_bar"]) == (plan.omega, plan.m_bar)]
-    results["model"] = _export_model(main, out / "model" / f"{Path(preset).stem}.npz")
-    results["training"] = {"jobs": len(done), "env_steps": sum(j["env_steps"] for j in done),
-                           "main_updates": main[0]["updates"] if main else 0,
-                           "main_episodes": min(j["episodes"] for j in main) if main else 0}
-    results["curves"] = _curves(main, configs, plan)
-    results["paired"] = _paired(main, configs, plan)
-    results["evaluation"] = _evaluate_all(main, configs, plan, reference=plan.reference)
-    results["quality"] = _quality(results["evaluation"], configs)
-    results["ablation"] = _ablation(paper, configs, plan)
-    results["grid"] = _grid(main, configs, plan)
-    results["per_robot"] = _per_robot(done, preset, configs, plan)
-    results["optimum"] = _optimum(optimum, plan)
+    runs = {"env_steps": sum(j["env_steps"] for j in done), "jobs": len(done)}
+    if "paper" in plan.sections:
+        paper = [j for j in done if j["preset"] == preset and j["network"] == "mlp"]
+        main = [j for j in paper if (j["omega"], j["m_bar"]) == (plan.omega, plan.m_bar)]
+        results.update(_section(preset, main, plan, reference=plan.reference))
+        results["training"].update(runs)
+        results["model"] = _export_model(main, out / "model" / f"{Path(preset).stem}.npz")
+        results["ablation"] = _ablation(paper, configs, plan)
+        results["grid"] = _grid(main, configs, plan)
+        beside = [j for j in done if j["preset"] == preset and j["network"] == "per_robot"]
+        results["per_robot_paper"] = _section(preset, beside, plan, reference=False)
+        results["optimum"] = _optimum(optimum[0], plan)
+    if "heavy" in plan.sections:
+        heavy = [j for j in done if j["preset"] == plan.heavy_preset]
+        results["heavy"] = _section(plan.heavy_preset, heavy, plan, reference=plan.reference)
+        results["heavy"]["robustness"] = _robustness(heavy, load_preset(plan.heavy_preset),
+                                                     plan)
+        results["heavy"]["model"] = _export_model(
+            heavy, out / "model" / f"{Path(plan.heavy_preset).stem}.npz")
+    if "mixed" in plan.sections:
+        mixed = [j for j in done if j["preset"] == MIXED]
+        results["mixed"] = _section(MIXED, mixed, plan, reference=False)
+        results["mixed"]["fleets"] = {c.name: c.n_robots for c in load_preset(MIXED)}
     results["wall_s"] = time.monotonic() - started
     return results
+
+
+def _section(preset: str, jobs: list[dict], plan: Plan, reference: bool) -> dict:
+    """One preset's trained FL and DL runs: training, curves (Figs 4-5), the FL - DL pairs,
+    every policy and heuristic evaluated, and the verdicts against nearest. Every section
+    has these keys."""
+    configs = load_preset(preset)
+    evaluation = _evaluate_all(jobs, configs, plan, reference=reference)
+    return {"preset": Path(preset).stem, "warehouses": [c.name for c in configs],
+            "network": jobs[0]["network"] if jobs else None,
+            "warm_start": jobs[0].get("warm_start") if jobs else None,
+            "theory": {c.name: _theory(c) for c in configs},
+            "training": {"runs": len(jobs),
+                         "updates": max((j["updates"] for j in jobs), default=0),
+                         "episodes": min((j["episodes"] for j in jobs), default=0),
+                         "wall_s": sum(j["wall_s"] for j in jobs),
+                         "converged": _converged(jobs, configs)},
+            "curves": _curves(jobs, configs, plan),
+            "paired": _paired(jobs, configs, plan),
+            "evaluation": evaluation,
+            "quality": _quality(evaluation, configs)}
+
+
+def _converged(jobs: list[dict], configs, tail: float = 0.2) -> dict:
+    """Whether each mode's queue curve is flat over the last `tail` of its episodes: the
+    mean over seeds of the last tenth against the tenth before the tail (paired over
+    seeds), difference and 95% CI."""
+    out = {}
+    for mode in ("fl", "dl"):
+        mine = [j for j in jobs if j["mode"] == mode]
+        out[mode] = {}
+        for c in configs:
+            if not mine:
+                continue
+            ends, befores = [], []
+            for j in mine:
+                q = np.asarray(j["logs"][c.name]["queue"], float)
+                n = max(1, len(q) // 10)
+                cut = max(n, int(len(q) * (1 - tail)))
+                ends.append(q[-n:].mean())
+                befores.append(q[cut - n:cut].mean())
+            diff = np.subtract(ends, befores)
+            mean, half = mean_ci(diff)
+            ref = float(np.mean(befores))
+            # flat: a change under 5%, or one within a CI that is itself under 10%
+            flat = bool(abs(mean) <= 0.05 * ref
+                        or (half == half and abs(mean) <= half <= 0.1 * ref))
+            out[mode][c.name] = {"last_minus_before": {"mean": mean, "ci95": half},
+                                 "before": ref, "flat": flat}
+    return out
 
 
 def _export_model(jobs: list[dict], path: Path) -> dict | None:
@@ -214,16 +327,16 @@ def _export_model(jobs: list[dict], path: Path) -> dict | None:
     warehouse: arrays and JSON, no pickle) that `./wms demo` federates on from. After the
     last round every selected warehouse holds the global weights; warehouse 1's file also
     carries its observation statistics, which the weights were trained with."""
-    from wms_scheduler.trainer import load_agent, save_checkpoint
+    from wms_scheduler.trainer import checkpoint_path, load_agent, save_checkpoint
 
     fl = sorted((j for j in jobs if j["mode"] == "fl"), key=lambda j: j["seed"])
     if not fl:
         return None
-    source = Path(fl[0]["dir"]) / "warehouse_1" / "checkpoint.pt"
+    source = checkpoint_path(fl[0]["dir"], "warehouse_1")
     # the agent and what it was trained on; the environments' state (256 copies) stays
     agent, state = load_agent(source)
     path.parent.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(path, {"agent": agent.state_dict(), "observation": state["observation"],
+    save_checkpoint(path, {"agent": agent.policy_state(), "observation": state["observation"],
                            "config": state["config"]})
     return {"file": path.name, "from": str(source.relative_to(path.parent.parent)),
             "seed": fl[0]["seed"], "mode": "fl", "bytes": path.stat().st_size}
@@ -234,7 +347,12 @@ def rederive(results: dict, preset: str) -> dict:
     this code (the quality table), nothing trained or evaluated again; "report_commit"
     says which code did it."""
     results = dict(results)
-    results["quality"] = _quality(results["evaluation"], load_preset(preset))
+    if "evaluation" in results:
+        results["quality"] = _quality(results["evaluation"], load_preset(preset))
+    for key in ("per_robot_paper", "heavy", "mixed"):
+        if key in results:
+            section = results[key]
+            section["quality"] = _quality(section["evaluation"], load_preset(section["preset"]))
     results["report_commit"] = _commit()
     return results
 
@@ -322,87 +440,146 @@ def _summary(ev) -> dict:
     return out
 
 
-def _policy_runs(dirs: list[str], configs, episodes: int, sample: bool) -> list[list[dict]]:
-    """Per trained run, per warehouse: its evaluation summary."""
-    from wms_scheduler.evaluation import evaluate, resolve_policies
+def _policy_runs(dirs: list[str], configs, episodes: int, acting: str,
+                 seed: int = 0) -> list[list[dict]]:
+    """Per trained run, per warehouse: its evaluation summary (evaluation seed `seed`)."""
+    from wms_scheduler.evaluation import evaluate
+    from wms_scheduler.policy_spec import resolve
 
     per_run = []
     for d in dirs:
-        pols, _ = resolve_policies(d, configs, sample=sample)
-        per_run.append([_summary(e) for e in evaluate(configs, pols, episodes=episodes)])
+        pols, _ = resolve(d, configs, acting=acting)
+        per_run.append([_summary(e) for e in evaluate(configs, pols, episodes=episodes,
+                                                      seed=seed)])
     return per_run
 
 
 def _over_seeds(runs: list[list[dict]], i: int) -> dict:
-    """Mean over seeds +- 95% CI over seeds of warehouse i, for each measure."""
+    """Mean over seeds +- 95% CI over seeds of warehouse i, for each measure, with each
+    seed's value."""
     mean, half = mean_ci([r[i]["mean"] for r in runs])
     out = {"mean": mean, "ci95": half, "seeds": [r[i]["mean"] for r in runs]}
     for key in EXTRA_MEASURES:
         if runs and key in runs[0][i]:
-            m, h = mean_ci([r[i][key]["mean"] for r in runs])
-            out[key] = {"mean": m, "ci95": h}
+            values = [r[i][key]["mean"] for r in runs]
+            m, h = mean_ci(values)
+            out[key] = {"mean": m, "ci95": h, "seeds": values}
     return out
 
 
+#: how each trained policy is evaluated: the deployed policy (wms_scheduler.acting) under
+#: the mode's own name, its sampled and most-probable actions beside it
+ACTING_KEYS = (("", "deployed"), ("_sampled", "sample"), ("_most_probable", "most_probable"))
+
+
 def _evaluate_modes(jobs: list[dict], configs, plan: Plan, modes=("fl", "dl")) -> dict:
-    """Each mode's policies sampling their actions (as trained) and, as "<mode>_greedy",
-    taking each robot's most probable action."""
     out = {}
     for mode in modes:
         dirs = [j["dir"] for j in sorted(jobs, key=lambda j: j["seed"]) if j["mode"] == mode]
-        for key, sample in ((mode, True), (f"{mode}_greedy", False)):
-            runs = _policy_runs(dirs, configs, plan.eval_episodes, sample)
-            out[key] = {c.name: _over_seeds(runs, i) for i, c in enumerate(configs)}
+        if not dirs:
+            continue
+        for suffix, acting in ACTING_KEYS:
+            runs = _policy_runs(dirs, configs, plan.eval_episodes, acting)
+            out[mode + suffix] = {c.name: _over_seeds(runs, i) for i, c in enumerate(configs)}
     return out
 
 
 def _evaluate_all(jobs: list[dict], configs, plan: Plan, reference: bool = False) -> dict:
-    from wms_scheduler.evaluation import evaluate, resolve_policies
+    from wms_scheduler.evaluation import evaluate, evaluation_seed
+    from wms_scheduler.policy_spec import resolve
 
     out = _evaluate_modes(jobs, configs, plan)
     names = HEURISTIC_ROWS + ((REFERENCE,) if reference else ())
     for name in names:
-        pols, _ = resolve_policies(name, configs)
+        pols, _ = resolve(name, configs, seed=evaluation_seed(0))
         ev = evaluate(configs, pols, episodes=plan.eval_episodes)
         out[name] = {c.name: _summary(e) for c, e in zip(configs, ev)}
     return out
 
 
+MEASURE = "time_avg_queue"   # what the bars compare: the queue as theory counts it
+
+
+def against_nearest(seeds: list[float], nearest: float) -> dict:
+    """A trained policy's per-seed time-average queues against nearest's on the same
+    episodes (paired): the difference over seeds with its 95% CI, the worst seed, and the
+    bars (no worse: the CI reaches 0 or below; HEAVY_BAR below: the CI's upper end, and
+    the worst seed, below -HEAVY_BAR x nearest)."""
+    diff = np.asarray(seeds, float) - nearest
+    mean, half = mean_ci(diff)
+    upper = mean + (half if half == half else 0.0)
+    worst = float(diff.max())
+    return {"minus_nearest": {"mean": mean, "ci95": half}, "relative": mean / nearest,
+            "worst_seed": worst, "worst_seed_relative": worst / nearest,
+            "no_worse": bool(mean - (half if half == half else 0.0) <= 0),
+            "every_seed_no_worse": bool(worst <= 0),
+            "below_bar": bool(upper < -HEAVY_BAR * nearest),
+            "every_seed_below_bar": bool(worst < -HEAVY_BAR * nearest)}
+
+
 def _quality(ev: dict, configs) -> dict:
-    """Issue 9's test: each trained policy's mean queue minus the best heuristic's, over
-    seeds (every seed is evaluated on the same episodes as the heuristics: paired), and
-    the share of the gap between the best heuristic and the rollout reference it closes
-    (only where the reference is below the heuristic by more than its CI: a share of a gap
-    within the noise means nothing)."""
+    """Issue 14's test: each trained policy (deployed, sampled, most probable; FL and DL)
+    against nearest in time-average queue, paired over seeds (every seed is evaluated on
+    the same episodes as the heuristics), the worst seed beside the mean; and the share
+    of the gap between nearest and the rollout reference it closes (only where the
+    reference is below nearest by more than its CI: a share of a gap within the noise
+    means nothing)."""
     out = {}
     for c in configs:
-        best = min(HEURISTIC_ROWS, key=lambda k: ev[k][c.name]["mean"])
-        b = ev[best][c.name]["mean"]
-        row = {"best_heuristic": best, "best_heuristic_mean": b}
-        ref = ev.get(REFERENCE, {}).get(c.name)
-        for key in ("fl", "fl_greedy", "dl", "dl_greedy"):
-            seeds = np.asarray(ev[key][c.name]["seeds"]) - b
-            mean, half = mean_ci(seeds)
-            row[key] = {"minus_best": {"mean": mean, "ci95": half},
-                        "no_worse": bool(mean - half <= 0) if half == half else None}
-            if ref is not None and b - ref["mean"] > half_width(ref):   # a gap the CI sees
-                row[key]["gap_closed"] = (b - ev[key][c.name]["mean"]) / (b - ref["mean"])
+        best = min(HEURISTIC_ROWS, key=lambda k: ev[k][c.name][MEASURE]["mean"])
+        near = ev["nearest"][c.name][MEASURE]["mean"]
+        row = {"best_heuristic": best,
+               "best_heuristic_mean": ev[best][c.name][MEASURE]["mean"],
+               "nearest_mean": near, "measure": MEASURE}
+        ref = ev.get(REFERENCE, {}).get(c.name, {}).get(MEASURE)
+        for key in (k for k in ev if k.split("_")[0] in ("fl", "dl")):
+            row[key] = against_nearest(ev[key][c.name][MEASURE]["seeds"], near)
+            if ref is not None and near - ref["mean"] > half_width(ref):   # a gap the CI sees
+                row[key]["gap_closed"] = ((near - ev[key][c.name][MEASURE]["mean"])
+                                          / (near - ref["mean"]))
         if ref is not None:
-            row["reference_minus_best"] = ref["mean"] - b
-            row["reference_below_best"] = bool(b - ref["mean"] > half_width(ref))
+            row["reference_minus_nearest"] = ref["mean"] - near
+            row["reference_below_nearest"] = bool(near - ref["mean"] > half_width(ref))
         out[c.name] = row
     return out
 
 
-def _per_robot(jobs: list[dict], preset: str, configs, plan: Plan) -> dict:
-    """The shared-weights agent: FL and DL on the mixed fleets, FL on the paper's."""
-    mixed_cfgs = load_preset(MIXED)
-    mixed = [j for j in jobs if j["preset"] == MIXED]
-    paper = [j for j in jobs if j["preset"] == preset and j["network"] == "per_robot"]
-    return {"mixed_fleets": {"fleets": {c.name: c.n_robots for c in mixed_cfgs},
-                             "theory": {c.name: _theory(c) for c in mixed_cfgs},
-                             "evaluation": _evaluate_all(mixed, mixed_cfgs, plan)},
-            "paper_fl": _evaluate_modes(paper, configs, plan, ("fl",))}
+def robust_factors(cfg, plan: Plan) -> list[float]:
+    """The rate multipliers of the robustness check for one warehouse: the plan's, and the
+    one at which its rho reaches plan.robust_rho (rho is linear in the rate)."""
+    from wms_scheduler.evaluation import rho_of
+
+    return sorted(set(plan.rate_factors) | {round(plan.robust_rho / rho_of(cfg), 4)})
+
+
+def _robustness(jobs: list[dict], configs, plan: Plan) -> dict:
+    """Off the training point: each mode's deployed policies on arrival rates never trained
+    on (robust_factors) and on evaluation seed 1 (engine seeds used nowhere else), against
+    nearest on the same episodes (one batched evaluation: the same arrivals for every
+    policy), paired over seeds; the worst seed beside the mean."""
+    from wms_scheduler.evaluation import evaluate
+    from wms_scheduler.policy_spec import resolve
+
+    points = [(c, f) for c in configs for f in robust_factors(c, plan)]
+    scaled = [dataclasses.replace(c, rate_storage_per_min=c.rate_storage_per_min * f,
+                                  rate_retrieval_per_min=c.rate_retrieval_per_min * f)
+              for c, f in points]
+    seed, measure = 1, MEASURE
+    near_pols, _ = resolve("nearest", scaled)
+    nearest = evaluate(scaled, near_pols, episodes=plan.eval_episodes, seed=seed)
+    per_mode = {}
+    for mode in ("fl", "dl"):
+        dirs = [j["dir"] for j in sorted(jobs, key=lambda j: j["seed"]) if j["mode"] == mode]
+        if dirs:
+            per_mode[mode] = _policy_runs(dirs, scaled, plan.eval_episodes, "deployed", seed)
+    out: dict = {"eval_seed": seed}
+    for i, ((c, factor), ne) in enumerate(zip(points, nearest)):
+        n_mean = ne.estimates[measure].mean
+        row = {"factor": factor, "rho": ne.rho, "nearest": n_mean}
+        for mode, runs in per_mode.items():
+            row[mode] = against_nearest([r[i][measure]["mean"] for r in runs], n_mean)
+        out.setdefault(c.name, []).append(row)
+    return out
 
 
 def _ablation(jobs: list[dict], configs, plan: Plan) -> list[dict]:
@@ -420,7 +597,8 @@ def _ablation(jobs: list[dict], configs, plan: Plan) -> list[dict]:
 
 def _grid(jobs: list[dict], configs, plan: Plan) -> dict:
     """Mean queue over lambda_I x lambda_O for FL and DL (mean over seeds), per warehouse."""
-    from wms_scheduler.evaluation import evaluate, resolve_policies
+    from wms_scheduler.evaluation import evaluate
+    from wms_scheduler.policy_spec import resolve
 
     points = [(li, lo) for li in GRID for lo in GRID]
     out = {"rates_per_min": list(GRID)}
@@ -430,7 +608,7 @@ def _grid(jobs: list[dict], configs, plan: Plan) -> dict:
             grid_cfgs = [dataclasses.replace(c, rate_storage_per_min=float(li),
                                              rate_retrieval_per_min=float(lo))
                          for c in configs for li, lo in points]
-            trained, _ = resolve_policies(j["dir"], configs, sample=True)
+            trained, _ = resolve(j["dir"], configs, acting="sample")
             pols = [p for p in trained for _ in points]
             ev = evaluate(grid_cfgs, pols, episodes=plan.grid_episodes)
             per_seed.append(np.array([e.estimates["mean_queue"].mean for e in ev]))

@@ -97,6 +97,10 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
         raise ConfigError(f"mode: {mode!r}: expected one of {', '.join(MODES)}")
     path = preset_path(preset)
     params = preset_params(path)
+    if mode != "heuristic" and learn.initial_model:
+        # a trained model decides the observation and network the WMSs learn on with
+        model = model_params(learn.initial_model)
+        params = {m: p | model for m, p in params.items()}
     nodes = []
     for m, preset_values in params.items():
         ns = f"/warehouse_{m}"
@@ -104,13 +108,15 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
                "wait_for_recorder": record is not None}
         wms = {"wait_for_recorder": record is not None} | ({"policy": policy} if policy else {})
         if mode != "heuristic":
+            from wms_scheduler.trainer import checkpoint_path  # torch: only when learning
+
             # a WMS at its update or its round barrier holds its sim: give it time
             sim["lockstep_timeout_s"] = 300.0
             wms |= {"policy": "ppo", "mode": "learn", "policy_seed": learn.seed,
-                    "checkpoint": str(learn.out / f"warehouse_{m}" / "checkpoint.pt"),
+                    "checkpoint": str(checkpoint_path(learn.out, f"warehouse_{m}")),
                     "ppo.rollout_steps": learn.rollout_steps}
             if learn.initial_model:   # an empty string is no ROS argument (`name:=`)
-                wms["initial_model"] = str(learn.initial_model)
+                wms |= {"initial_model": str(learn.initial_model)} | model
         if mode == "fl":
             wms |= {"fed.enabled": True, "fed.keys_dir": str(learn.keys_dir or "")}
         with in_preset(path, m):   # the WMS reads every value the sim reads, and more
@@ -123,6 +129,20 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
     if record is not None:
         nodes.insert(0, NodeSpec("recorder", "recorder", "/", None, {"output": str(record)}))
     return nodes
+
+
+def model_params(path: Path) -> dict:
+    """The WMS parameters a trained model's file implies: its observation and network
+    (its hidden widths follow from the file: wms_scheduler.federated.shaped_like_model).
+    ConfigError of one line for a file that is not a model."""
+    from wms_scheduler.trainer import load_agent  # torch: only when learning
+
+    try:
+        agent, state = load_agent(path)
+    except ValueError as e:
+        raise ConfigError(f"initial_model: {e}") from None
+    return {"observation": state.get("observation", "paper"),
+            "ppo.network": agent.config.network}
 
 
 def fed_server_node(params: dict[int, dict], learn: LearnOptions) -> NodeSpec:
