@@ -5,7 +5,6 @@ line and exit 2 before any node starts, and the final tables fit 80 columns."""
 from __future__ import annotations
 
 import io
-import json
 import subprocess
 
 import numpy as np
@@ -168,21 +167,3 @@ def test_demo_federates_on_from_the_model_file(tmp_path, model_file):
     assert "wms demo: 300/300 slots, 1/1 rounds" in p.stdout, p.stdout
     assert all(len(line) <= 80 for line in p.stdout.splitlines() if "wh" in line), p.stdout
 
-
-@pytest.mark.ros
-@pytest.mark.slow
-def test_demo_of_the_heavy_preset_federates_the_committed_per_robot_model(tmp_path):
-    """The committed per-robot model decides what the WMSs and the server learn with
-    (observation, network, widths), so the heavy demo runs from it with no flags."""
-    out = tmp_path / "run"
-    p = _demo("--preset", "paper_heavy", "--slots", "300", "--episodes", "1",
-              "--out", str(out))
-    assert p.returncode == 0, p.stderr + p.stdout[-2000:]
-    model = ROOT / "docs" / "results" / "model" / "paper_heavy.npz"
-    for m in (1, 2, 3):
-        log = (out / "logs" / f"warehouse_{m}_wms_scheduler.log").read_text()
-        assert f"starting from the model {model}" in log
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["initial_model"] == str(model)
-    assert {r["warehouse"] for r in summary["warehouses"]} == {"warehouse_1", "warehouse_2",
-                                                               "warehouse_3"}

@@ -20,7 +20,7 @@ HEAVY = str(ROOT / "config" / "paper_heavy.yaml")
 
 
 def test_the_committed_model_decides_over_ros_as_in_process(tmp_path):
-    from wms_msgs.msg import QueueState
+    from wms_msgs.msg import AssignmentArray, QueueState, WarehouseReport
 
     cfg = load_preset("paper_heavy")[0]
     slots = cfg.episode_slots
@@ -31,6 +31,11 @@ def test_the_committed_model_decides_over_ros_as_in_process(tmp_path):
     with probe_node(env) as (node, executor):
         node.create_subscription(QueueState, "/warehouse_1/queue",
                                  lambda m: queue.setdefault(m.slot, m), qos.SLOT_TOPICS)
+        # the nodes wait for a reader on each topic (wait_for_recorder): no slot is missed
+        node.create_subscription(WarehouseReport, "/warehouse_1/report", lambda m: None,
+                                 qos.SLOT_TOPICS)
+        node.create_subscription(AssignmentArray, "/warehouse_1/assignments", lambda m: None,
+                                 qos.SLOT_TOPICS)
         wms = start(node_command("wms_scheduler", params_file=HEAVY, policy="ppo", mode="act",
                                  checkpoint=str(MODEL), wait_for_recorder=True), env,
                     tmp_path / "wms.log")

@@ -301,7 +301,7 @@ def test_ppo_comes_within_5_percent_of_the_optimal_average_queue(small):
     for _ in range(PPO_UPDATES):
         learner.rollout_and_update()
     trained_s = time.perf_counter() - t0
-    policy = agent_policy(learner.agent, "paper", cfg.layout, deterministic=True)
+    policy = agent_policy(learner.agent, "paper", cfg.layout, "most_probable")
     # Evaluation on seeds disjoint from training (EVAL_SEED_BASE and up), from empty
     # warehouses. Control variate: a table policy `twin` doing what PPO did most often in
     # each state of a pilot run (its own seed; the optimum where the pilot never went) runs

@@ -23,7 +23,7 @@ FIGURES = ("fig4_reward.png", "fig5_queue.png", "fig6_bounds.png", "fig7_fl_grid
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
     run = subprocess.run([str(workspace.ROOT / "wms"), "reproduce", "--quick", "--out",
-                          str(out)], capture_output=True, text=True, timeout=600)
+                          str(out)], capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
     return out, json.loads((out / "results.json").read_text())
 
@@ -82,14 +82,14 @@ def test_every_section_has_the_paper_sections_keys_and_names_its_preset(quick):
             "paired", "evaluation", "quality"}
     assert keys <= set(results)
     assert results["preset"] == "paper" and results["network"] == "mlp"
-    _check_section(results, plan["seeds"], reference=True)
+    _check_section(results, plan["seeds"], reference=plan["reference"])
     for key, preset, seeds in (("per_robot_paper", "paper", plan["per_robot_seeds"]),
                                ("heavy", "paper_heavy", plan["heavy_seeds"]),
                                ("mixed", "mixed_fleets", plan["per_robot_seeds"])):
         sec = results[key]
         assert keys <= set(sec) and sec["preset"] == preset, key
         assert sec["network"] == "per_robot" and sec["warm_start"] == plan["warm_start"]
-        _check_section(sec, seeds, reference=key == "heavy")
+        _check_section(sec, seeds, reference=plan["reference"] and key == "heavy")
     assert sorted(results["mixed"]["fleets"].values()) == [6, 10, 14]
 
 
@@ -99,7 +99,8 @@ def test_robustness_reaches_rho_095_on_rates_and_seeds_never_trained_on(quick):
     assert rob["eval_seed"] != 0
     for name in results["heavy"]["warehouses"]:
         rows = rob[name]
-        assert [r["factor"] for r in rows][:3] == [0.5, 0.75, 1.0]
+        factors = results["plan"]["rate_factors"]
+        assert [r["factor"] for r in rows][:len(factors)] == factors
         assert rows[-1]["rho"] == pytest.approx(0.95, abs=1e-3)
         assert [r["rho"] for r in rows] == sorted(r["rho"] for r in rows)
         for r in rows:

@@ -75,10 +75,13 @@ class Plan:
         return max(1, rounds) * omega
 
 
-QUICK = Plan(seeds=2, episodes=8, envs=8, rollout_steps=64, eval_episodes=6, grid_episodes=1,
+#: every section's code on small sizes: no rollout reference (the slowest policy to
+#: evaluate), one rate off the training point besides rho 0.95
+QUICK = Plan(seeds=2, episodes=8, envs=8, rollout_steps=64, eval_episodes=3, grid_episodes=1,
+             reference=False, rate_factors=(1.0,), warm_start_iterations=1,
              ablation=((2, 3), (1, 1)), ablation_seeds=1, ablation_episodes=4,
              per_robot_seeds=1, per_robot_episodes=4, heavy_seeds=2, heavy_episodes=8,
-             warm_start_iterations=2, curve_window=2, curve_stride=1,
+             curve_window=2, curve_stride=1,
              optimum_updates=10, optimum_copies=64, optimum_slots=600)
 
 MIXED = "mixed_fleets"   # config/mixed_fleets.yaml: 6, 10 and 14 robots
@@ -588,7 +591,7 @@ def _ablation(jobs: list[dict], configs, plan: Plan) -> list[dict]:
     for om, mb in settings:
         mine = [j for j in jobs if j["mode"] == "fl" and (j["omega"], j["m_bar"]) == (om, mb)]
         mine = sorted(mine, key=lambda j: j["seed"])[:plan.ablation_seeds]
-        runs = _policy_runs([j["dir"] for j in mine], configs, plan.eval_episodes, True)
+        runs = _policy_runs([j["dir"] for j in mine], configs, plan.eval_episodes, "deployed")
         rows.append({"omega": om, "m_bar": mb, "seeds": len(mine),
                      "episodes": min((j["episodes"] for j in mine), default=0),
                      "queue": {c.name: _over_seeds(runs, i) for i, c in enumerate(configs)}})
