@@ -71,40 +71,33 @@ def server_initial_model(params: Mapping) -> tuple[Architecture, dict[str, np.nd
         raise ConfigError(str(e)) from None
     template = PPO(obs_dim, [N_ACTIONS] * p["n_robots"], config)
     if p["initial_model"]:
-        template = shaped_like_model(template, p["initial_model"])
-        model = load_initial_model(p["initial_model"], template, p["observation"])
+        template, model = load_initial_model(p["initial_model"], template, p["observation"],
+                                             take_widths=True)
         return agent_architecture(template), agent_weights(model)
     return agent_architecture(template), initial_weights(template, p["init_seed"])
 
 
-def load_initial_model(path: str | Path, agent: PPO, observation: str) -> PPO:
-    """The agent of checkpoint ``path`` (the safe loader: nothing unpickled), checked to
-    fit ``agent``, which reads ``observation`` (wms_scheduler.policy_spec.check_fits: its
-    fleet, observation, network and hidden layers): ConfigError of one line naming the
-    file and what differs, so a model of another preset is refused before any node starts."""
+def load_initial_model(path: str | Path, agent: PPO, observation: str, *,
+                       take_widths: bool = False) -> tuple[PPO, PPO]:
+    """The agent of checkpoint ``path`` (the safe loader: nothing unpickled), read once,
+    checked to fit ``agent``, which reads ``observation`` (wms_scheduler.policy_spec.
+    check_fits: its fleet, observation, network and hidden layers): (the agent, the
+    model). take_widths: a trained model decides its network's widths (the per-robot
+    profile's are not Table I's), so the agent is first rebuilt of its own configuration
+    with the model's hidden layers; the node's ppo.* parameters say how it learns on.
+    ConfigError of one line naming the file and what differs, so a model of another
+    preset is refused before any node starts."""
     try:
         model, state = load_agent(path)
+        if take_widths and model.config.network == agent.config.network \
+                and model.config.hidden != agent.config.hidden:
+            agent = PPO(agent.obs_dim, agent.nvec,
+                        dataclasses.replace(agent.config, hidden=model.config.hidden))
         check_fits(path, model, state, f"the agent {agent.architecture_id}", len(agent.nvec),
                    observation=observation, agent=agent)
     except ValueError as e:
         raise ConfigError(f"initial_model: {e}") from None
-    return model
-
-
-def shaped_like_model(agent: PPO, path: str | Path) -> PPO:
-    """`agent`, or a new agent of its configuration with the hidden layers of the model in
-    `path` where they differ: a trained model decides its network's widths (the per-robot
-    profile's are not Table I's), the node's ppo.* parameters how it learns on. An
-    unreadable file is left to load_initial_model's one-line refusal."""
-    try:
-        model, _ = load_agent(path)
-    except ValueError:
-        return agent
-    if (model.config.hidden == agent.config.hidden
-            or model.config.network != agent.config.network):
-        return agent
-    config = dataclasses.replace(agent.config, hidden=model.config.hidden)
-    return PPO(agent.obs_dim, agent.nvec, config)
+    return agent, model
 
 
 def start_from(agent: PPO, model: PPO) -> None:
@@ -127,8 +120,9 @@ def start_learner_from(path: str, learner: OnlineLearner | None, resumed: bool) 
         raise ConfigError(f"initial_model: {path!r}: needs policy:=ppo mode:=learn "
                           "(mode:=act acts from `checkpoint`)")
     if not resumed:
-        learner.agent = shaped_like_model(learner.agent, path)
-        start_from(learner.agent, load_initial_model(path, learner.agent, learner.observation))
+        learner.agent, model = load_initial_model(path, learner.agent, learner.observation,
+                                                  take_widths=True)
+        start_from(learner.agent, model)
     return not resumed
 
 

@@ -113,7 +113,7 @@ def train(run: TrainingRun, out: Path | None = None, *, resume: bool = False,
     start = time.monotonic()
     learners, resumed = _learners(run, out, resume)
     if run.initial_model is not None and not resumed:
-        model = load_initial_model(run.initial_model, learners[0].agent, run.observation)
+        _, model = load_initial_model(run.initial_model, learners[0].agent, run.observation)
         for ln in learners:
             start_from(ln.agent, model)
     trainer = None

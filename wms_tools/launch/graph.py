@@ -133,7 +133,7 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
 
 def model_params(path: Path) -> dict:
     """The WMS parameters a trained model's file implies: its observation and network
-    (its hidden widths follow from the file: wms_scheduler.federated.shaped_like_model).
+    (its hidden widths follow from the file: wms_scheduler.federated.load_initial_model).
     ConfigError of one line for a file that is not a model."""
     from wms_scheduler.trainer import load_agent  # torch: only when learning
 
