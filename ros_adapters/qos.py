@@ -27,6 +27,14 @@ LATCHED_READER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64,
                             reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
+#: The reader of /fed/round. FedRound is small (its bound is 2 kB), so depth costs little:
+#: 1024 hold 20 s of a 50 Hz flood in 2 MB at most. At LATCHED_READER's 64, a WMS on a busy
+#: machine (two CPU hogs beside the test graph) lost half of a flood's announcements before
+#: its federation thread took them: lost to the reader's history, so never counted.
+ROUND_READER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1024,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
 #: /fed/local_weights: reliable. On a keyless topic a reader's KEEP_LAST depth is shared by
 #: all writers, so it must hold every warehouse's update of a round arriving at once (with
 #: depth 10, 30 warehouses lost half their updates silently: ./wms bench --only fed); 64 is

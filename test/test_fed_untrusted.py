@@ -197,7 +197,7 @@ class Attacker:
                                                     JUNK)}
         node.create_subscription(ModelWeightsMsg, "/fed/global_weights", self.on_global,
                                  qos.LATCHED_READER)
-        node.create_subscription(FedRound, "/fed/round", self.on_round, qos.LATCHED_READER)
+        node.create_subscription(FedRound, "/fed/round", self.on_round, qos.ROUND_READER)
         for name, topic in (("wms", "/warehouse_1/fed_status"), ("server", "/fed/status")):
             node.create_subscription(
                 String, topic, lambda m, n=name: self.status.__setitem__(n, json.loads(m.data)),
@@ -296,7 +296,8 @@ def test_junk_floods_replays_and_fuzz_cost_the_federation_nothing(tmp_path):
     for r in range(last - FLOOD_ROUNDS, last):   # the flooded rounds: each global loaded
         assert f"round {r}: sent {ROLLOUT} samples, holds version {r + 1}" in wms_log, r
     assert "within fed.wait_timeout_s" not in wms_log
-    assert counted, (probe.sent, probe.status)
+    assert counted, (probe.sent, {(who, what): probe.refused(who, what) for who, what in (
+        ("wms", "refused_rounds"), ("wms", "refused_globals"), ("server", "rejected"))})
     assert min(probe.sent.values()) >= FLOOD_HZ * flooded * FLOOD_ROUNDS * 0.5
     # the replays were among them, and refused as old
     assert probe.status["wms"]["refused_globals"].get("stale_round", 0) >= FLOOD_ROUNDS

@@ -3,6 +3,8 @@ global models of the in-process federated trainer with the same seeds."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -112,3 +114,36 @@ def test_a_restarted_wms_resumes_from_its_checkpoint_and_the_latest_global_model
         assert "after 2 updates" in again and "starts from global model version 2" in again
     finally:
         stop(server)
+
+
+@pytest.mark.parametrize("signal", [2, 15], ids=["SIGINT", "SIGTERM"])
+def test_a_wms_waiting_at_the_barrier_exits_0_at_once_on_a_stop_signal(tmp_path, signal):
+    """No server: the WMS waits for the global model it must start from (for
+    fed.wait_timeout_s, 120 s). Ctrl-C or SIGTERM ends the wait and the process, exit code
+    0."""
+    import subprocess
+
+    from wms_msgs.msg import WarehouseReport
+
+    env = graph_env()
+    wms = start(node_command("wms_scheduler", policy="ppo", mode="learn", fed__enabled=True,
+                             **PPO_PARAMS), env, tmp_path / "wms.log")
+    sim = start(node_command("sim_warehouse", max_slots=10, lockstep_timeout_s=60.0), env,
+                tmp_path / "sim.log")
+    try:
+        with probe_node(env) as (node, executor):
+            reports = []
+            node.create_subscription(WarehouseReport, "/warehouse_1/report", reports.append,
+                                     qos.SLOT_TOPICS)
+            assert spin_until(executor, lambda: reports, 120), \
+                (tmp_path / "sim.log").read_text()[-2000:]
+        time.sleep(2.0)   # the WMS has the report and waits at the barrier
+        assert wms.poll() is None, (tmp_path / "wms.log").read_text()[-2000:]
+        wms.send_signal(signal)
+        try:
+            rc = wms.wait(10)
+        except subprocess.TimeoutExpired:
+            rc = None
+        assert rc == 0, (rc, (tmp_path / "wms.log").read_text()[-2000:])
+    finally:
+        stop(sim, wms)

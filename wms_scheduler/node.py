@@ -149,7 +149,11 @@ def main(args=None) -> int:
         # thread of its own, so its callbacks run while the report callback waits
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        try:
+            executor.spin()
+        finally:
+            if node.fed is not None:
+                node.fed.close()
 
     return run_node("wms_scheduler", body, args)
 

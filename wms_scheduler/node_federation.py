@@ -18,7 +18,7 @@ transient-local topic).
 Untrusted input costs nothing: an announcement is taken only when signed by the server
 and news to this warehouse (FedClient.check_round), a global only when it is
 (FedClient.accept_global); the readers are deep enough that refused samples cannot push
-a genuine one out (ros_adapters.qos.LATCHED_READER). Every refusal is logged once per
+a genuine one out (ros_adapters.qos.LATCHED_READER, ROUND_READER). Every refusal is logged once per
 code and counted in `fed_status` (std_msgs/String, latched, JSON: the version held, the
 round taken, refusals by code), published after every message of /fed/round or
 /fed/global_weights.
@@ -80,10 +80,11 @@ class FedLink:
                    start_parameter_services=False)
         self.pub = fed.create_publisher(ModelWeightsMsg, "/fed/local_weights", qos.FED_UPDATES)
         self.status_pub = fed.create_publisher(String, "fed_status", qos.LATCHED)
-        fed.create_subscription(FedRound, "/fed/round", self.on_round, qos.LATCHED_READER)
+        fed.create_subscription(FedRound, "/fed/round", self.on_round, qos.ROUND_READER)
         fed.create_subscription(ModelWeightsMsg, "/fed/global_weights", self.on_global,
                                 qos.LATCHED_READER)
         self.failed: BaseException | None = None
+        self.spinning = True
         self.reraise = node.create_guard_condition(self.raise_failure)
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(fed)
@@ -91,7 +92,8 @@ class FedLink:
         # switch interval each of this thread's waits for the GIL could take that long, and
         # under a 50 Hz flood it fell seconds behind (and its readers overflowed)
         sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
-        threading.Thread(target=self.spin, name="federation", daemon=True).start()
+        self.thread = threading.Thread(target=self.spin, name="federation", daemon=True)
+        self.thread.start()
 
     def spin(self) -> None:
         try:
@@ -105,6 +107,17 @@ class FedLink:
                 self.failed = e
                 self.cond.notify_all()   # a barrier waiting raises it
             self.reraise.trigger()       # an idle executor raises it
+        finally:
+            with self.cond:
+                self.spinning = False
+                self.cond.notify_all()   # a barrier waiting ends: nothing more will come
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Before the process exits: end the federation's spin and wait for its thread, so
+        the interpreter does not tear rclpy down under a thread still inside it (a WMS that
+        left this to exit aborted there now and then: exit code -6)."""
+        self.executor.shutdown(timeout_sec=timeout_s)
+        self.thread.join(timeout_s)
 
     def raise_failure(self) -> None:
         if self.failed is not None:
@@ -156,9 +169,11 @@ class FedLink:
     # Barriers (the report callback's thread) ----------------------------------------
     def wait_for(self, what: str, predicate) -> bool:
         with self.cond:
-            if self.cond.wait_for(lambda: self.failed is not None or predicate(),
-                                  timeout=self.timeout_s):
+            if self.cond.wait_for(lambda: self.failed is not None or not self.spinning
+                                  or predicate(), timeout=self.timeout_s):
                 self.raise_failure()
+                if not self.spinning and not predicate():   # Ctrl-C or SIGTERM meanwhile
+                    raise ExternalShutdownException()
                 return True
         self.node.get_logger().warning(f"no {what} within fed.wait_timeout_s "
                                        f"({self.timeout_s:.0f} s): training on locally")
