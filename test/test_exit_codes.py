@@ -133,12 +133,13 @@ def _two_small_warehouses(tmp_path):
 @pytest.mark.ros
 @pytest.mark.slow
 def test_a_federated_launch_that_completes_its_slots_exits_0_every_time(tmp_path):
-    """Ten short FL launches (two warehouses, a PPO update each, a FedAvg round): every
+    """Three short FL launches (two warehouses, a PPO update each, a FedAvg round): every
     one exits 0 and aggregated its round. One in seven of the paper's exited 1 when a WMS's
-    shutdown raced rclpy's signal thread."""
+    shutdown raced rclpy's signal thread; the race itself is tested deterministically
+    above, and a WMS's stop at the barrier in test_fl_graph, so three launches suffice."""
     preset = _two_small_warehouses(tmp_path)
     failed = {}
-    for run in range(10):
+    for run in range(3):
         out = tmp_path / f"run_{run}"
         p = wms("launch", str(preset), "--mode", "fl", "--slots", "8", "--rollout-steps", "4",
                 "--no-record", "--out", str(out), timeout=180)

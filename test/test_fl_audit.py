@@ -62,3 +62,19 @@ def test_the_recording_of_a_federated_run_is_an_audit_trail(tmp_path):
         got = glob[n + 1].arrays()
         for name, value in expected.items():
             np.testing.assert_array_equal(got[name], value, err_msg=f"round {n}: {name}")
+    # ./wms report and info read the same story from the bag alone
+    from wms_tools.recording import bag_report
+
+    series = bag_report.series(out)
+    fed = series["federation"]
+    assert [v for _t, v in fed["globals"]] == [g.round for g in glob]
+    assert sorted((r, s) for _t, s, r in fed["updates"]) == sorted(
+        (n, s) for n, by in local.items() for s in by)
+    assert bag_report.stragglers(fed) == {}   # every selected warehouse answered in time
+    assert set(series["warehouses"]) == {"/warehouse_1", "/warehouse_2", "/warehouse_3"}
+    report = subprocess.run([str(workspace.ROOT / "wms"), "report", str(out), "-o",
+                             str(tmp_path / "plots")], capture_output=True, text=True,
+                            timeout=120)
+    assert report.returncode == 0, report.stderr
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
+        "queue.png", "rounds.png", "utilisation.png", "waiting.png"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 from collections import Counter
 
@@ -23,10 +24,12 @@ def test_launch_paper_records_every_topic(tmp_path):
     recording = tmp_path / "recording.mcap"
     counts = Counter()
     slots = {}
+    arrived: Counter = Counter()
     for m in read_ros2_messages(str(recording)):
         counts[m.channel.topic] += 1
         if m.channel.topic.endswith("/report"):
             slots.setdefault(m.channel.topic, []).append(m.ros_msg.slot)
+            arrived[m.channel.topic] += len(m.ros_msg.arrivals)
         assert m.schema.name.startswith("wms_msgs/msg/") or m.channel.topic.startswith("/")
     for w in (1, 2, 3):
         for topic in ("report", "assignments", "queue"):
@@ -40,6 +43,20 @@ def test_launch_paper_records_every_topic(tmp_path):
             "wms_msgs/msg/QueueState"} <= schemas
     logs = {f.name for f in (tmp_path / "logs").iterdir()}
     assert "warehouse_2_sim_warehouse.log" in logs and "recorder.log" in logs
+    # the run directory is a rosbag2 bag, and ./wms info accounts for every task in it
+    info = subprocess.run([str(ROOT / "wms"), "info", str(tmp_path), "--json"], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert info.returncode == 0, info.stderr
+    summary = json.loads(info.stdout)
+    assert summary["messages"] == sum(counts.values())
+    assert {t["name"]: t["count"] for t in summary["topics"]} == dict(counts)
+    for w in (1, 2, 3):
+        activity = summary["fed_wms"]["warehouses"][f"/warehouse_{w}"]
+        assert (activity["reports"], activity["first_slot"], activity["last_slot"]) == (
+            SLOTS, 0, SLOTS - 1)
+        assert activity["arrived"] == arrived[f"/warehouse_{w}/report"] > 0
+        assert activity["arrived"] == (activity["completed"] + activity["waiting_at_end"]
+                                       + activity["in_service_at_end"])
 
 
 @pytest.mark.ros

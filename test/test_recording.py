@@ -491,6 +491,31 @@ def test_recording_reads_back_with_third_party_readers(recordings, stopped_by):
     assert listed[WEIGHTS]["topic_metadata"]["type"] == TYPES[WEIGHTS]
 
 
+@pytest.mark.parametrize("stopped_by", ["sigterm", "sigint"])
+@pytest.mark.ros
+def test_the_recordings_directory_is_a_rosbag2_bag(recordings, stopped_by):
+    """rosbags' rosbag2 Reader opens the directory by its metadata.yaml, as `ros2 bag info`
+    does, and decodes every message, wms_msgs included, from the bag's own definitions."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import Reader
+
+    bag_dir = recordings[stopped_by].parent
+    _header, _summary, decoded, _metadata = _read(recordings[stopped_by])
+    with Reader(bag_dir) as reader:
+        assert (reader.duration > 0, reader.message_count) == (True, len(decoded))
+        assert {c.topic: c.msgcount for c in reader.connections} == {
+            REPORT: N_REPORTS, QUEUE: N_QUEUE, WEIGHTS: 1}
+    with AnyReader([bag_dir]) as reader:
+        assert {c.topic: c.msgtype for c in reader.connections} == TYPES
+        theirs = [(c.topic, reader.deserialize(raw, c.msgtype))
+                  for c, _t, raw in reader.messages()]
+    assert [r.slot for t, r in theirs if t == REPORT] == list(range(N_REPORTS))
+    assert [(q.slot, q.queue_storage) for t, q in theirs if t == QUEUE] == [
+        (i, 2 * i) for i in range(N_QUEUE)]
+    (w,) = [m for t, m in theirs if t == WEIGHTS]
+    assert (w.sender, w.round, list(w.data)) == ("fed_server", 3, [0.5, 1.5, 2.5, 3.5])
+
+
 @pytest.mark.ros
 def test_both_recorders_got_the_same_bytes(recordings):
     data = {k: [(t, m.data) for t, m, _d in _read(recordings[k])[2]] for k in ("sigterm",
@@ -573,3 +598,81 @@ def test_replay_of_a_bad_file_is_one_line_and_exit_2(tmp_path):
                              timeout=30)  # fmt: skip
         assert out.returncode == 2
         assert len(out.stderr.strip().splitlines()) == 1 and str(path) in out.stderr
+
+
+def _report(slot: int, arrivals: int, completions: int, busy: int, waiting: int) -> dict:
+    return {"header": {"stamp": {"sec": slot, "nanosec": 0}, "frame_id": "warehouse_1"},
+            "slot": slot, "warehouse_id": 1, "slot_s": 5.0,
+            "arrivals": [{"task_id": 10 * slot + i + 1, "kind": 1, "block_row": 1,
+                          "block_col": 1, "arrival_stamp": {"sec": slot, "nanosec": 0}}
+                         for i in range(arrivals)],
+            "waiting": [], "completions": [{"task_id": 1, "kind": 1, "robot_id": 0,
+                                            "service_s": 3.0, "wait_s": 0.0}] * completions,
+            "robots": [{"robot_id": r, "robot_type": 0, "state": int(r < busy),
+                        "speed_mps": 1.5, "pick_place_s": 2.0, "remaining_s": 0.0,
+                        "task_id": 5 if r < busy else 0, "position_kind": 0, "block_row": 0,
+                        "block_col": 0} for r in range(3)],
+            "queue_storage": waiting, "queue_retrieval": 0, "rejected_assignments": 2,
+            "missed_slots": 0, "rejection_reasons": [], "refused_decisions": 0,
+            "extra_publisher_slots": 0}
+
+
+def test_info_reads_a_bag_directory_and_accounts_for_its_tasks(tmp_path, capsys):
+    """A bag written by BagWriter: its directory has metadata.yaml; ./wms info finds the
+    file by it and sums the reports (3 arrived = 1 completed + 1 waiting + 1 in service)."""
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    from wms_tools.cli import info
+
+    prefixes = bag.ament_prefixes(workspace.runtime_env(os.environ))
+    (bag_dir := tmp_path / "run").mkdir()
+    with bag.BagWriter(bag_dir / "recording.mcap", prefixes=prefixes) as writer:
+        writer.add_topic(REPORT, TYPES[REPORT], [bag.Qos()])
+        encode = serialize_dynamic(TYPES[REPORT], bag.schema_text(TYPES[REPORT], prefixes))
+        encoder = encode["wms_msgs/WarehouseReport"]
+        for slot, (arr, done, busy, wait) in enumerate([(2, 0, 1, 1), (1, 1, 1, 1)]):
+            writer.write(REPORT, encoder(_report(slot, arr, done, busy, wait)),
+                         10**9 * (slot + 1), 10**9 * (slot + 1))
+    meta = yaml.safe_load((bag_dir / "metadata.yaml").read_text())
+    assert meta["rosbag2_bagfile_information"]["relative_file_paths"] == ["recording.mcap"]
+    assert meta["rosbag2_bagfile_information"]["message_count"] == 2
+    assert info.main([str(bag_dir), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (out["messages"], out["duration_ns"], out["files"]) == (2, 10**9, ["recording.mcap"])
+    assert out["fed_wms"]["warehouses"]["/warehouse_1"] == {
+        "reports": 2, "first_slot": 0, "last_slot": 1, "arrived": 3, "completed": 1,
+        "waiting_at_end": 1, "in_service_at_end": 1, "rejected_assignments": 2,
+        "missed_slots": 0}
+    assert out["fed_wms"]["federation"] is None
+    assert info.main([str(bag_dir)]) == 0
+    text = capsys.readouterr().out
+    assert "Duration:          1.000000000s" in text and f"Topic: {REPORT}" in text
+    assert "tasks arrived 3, completed 1, at the end waiting 1 and in service 1" in text
+    # ./wms report: the plots of the same bag, its series from the same reports
+    from wms_tools.cli import report
+    from wms_tools.recording import bag_report
+
+    series = bag_report.series(bag_dir)["warehouses"]["/warehouse_1"]
+    assert (series["queue"], series["sim_s"], dict(series["busy"])) == (
+        [1, 1], [0.0, 1.0], {"AGV": [1 / 3, 1 / 3]})
+    assert series["waits"] == [0.0]
+    assert report.main([str(bag_dir), "-o", str(tmp_path / "plots")]) == 0
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
+        "queue.png", "utilisation.png", "waiting.png"]   # no federation: no rounds.png
+    # not a bag: one line, exit 2
+    (bag_dir / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    assert info.main([str(bag_dir)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "metadata.yaml" in err
+
+
+def test_a_straggler_is_a_selected_warehouse_without_an_update_before_the_global():
+    from wms_tools.recording.bag_report import stragglers
+
+    fed = {"announced": [(0.0, 0, [1, 2, 3]), (5.0, 1, [1, 2]), (9.0, 2, [1])],
+           "updates": [(1.0, "warehouse_1", 0), (2.0, "warehouse_3", 0),
+                       (4.5, "warehouse_2", 0),    # after round 0's global: late
+                       (6.0, "warehouse_1", 1), (7.0, "warehouse_2", 1),
+                       (6.5, "warehouse_3", 1)],   # not selected: no straggler, no credit
+           "globals": [(0.0, 0), (4.0, 1), (8.0, 2)], "refusals": []}
+    assert stragglers(fed) == {0: [2]}   # round 2 is still open: not judged

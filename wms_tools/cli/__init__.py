@@ -16,6 +16,8 @@ COMMANDS = {
     "launch": "start a graph from a preset or graph file",
     "record": "record the graph's topics to MCAP, as rosbag2 does",
     "replay": "republish an MCAP recording, as `ros2 bag play` does",
+    "info": "what a recording holds, as `ros2 bag info` prints it, and fed_wms's activity",
+    "report": "PNG plots of a run from its recording: queues, utilisation, waits, rounds",
     "recover": "make a recording whose recorder was killed readable, as `mcap recover` does",
     "analyze": "queueing theory of a preset: mu_k, rho, eqs 1 and 6-8, the exact CTMC",
     "train": "train the PPO agents, federated (FedAvg) or each alone (DL)",

@@ -50,6 +50,10 @@ def parser() -> argparse.ArgumentParser:
                         "all): paper: the paper's experiments; heavy: the per-robot model on "
                         "config/paper_heavy.yaml; mixed: fleets of 6, 10 and 14 robots")
     p.add_argument("--out", type=Path, help="output directory (default runs/<UTC time>)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with --out's stopped reproduction, with the plan it started "
+                        "with: each training run resumes from its checkpoints (exactly, "
+                        "as if never stopped); finished ones are read back")
     p.add_argument("--report-only", action="store_true",
                    help="train and evaluate nothing: rewrite --out's RESULTS.md and figures "
                         "from its results.json with this code")
@@ -73,6 +77,8 @@ def _run(args: argparse.Namespace) -> int:
             if value < 1:
                 raise ConfigError(f"--{key}: {value}: must be >= 1")
             plan = dataclasses.replace(plan, **{key: value})
+    if args.resume and args.out is None:
+        raise ConfigError("--resume: needs --out DIR, the stopped reproduction's directory")
     out = args.out or new_run_dir()
     out.mkdir(parents=True, exist_ok=True)
     with Progress(TextColumn("[bold]reproduce"), BarColumn(),
@@ -89,7 +95,7 @@ def _run(args: argparse.Namespace) -> int:
             bar.update(task, completed=n, total=total, eta=state["eta"])
 
         with _heartbeat(state, quiet=bar.console.is_terminal):
-            results = reproduce.run(args.preset, plan, out, progress)
+            results = reproduce.run(args.preset, plan, out, progress, resume=args.resume)
     write_outputs(results, out)
     print(f"wms reproduce: {out}/RESULTS.md, results.json, fig4-8 PNGs "
           f"({results['wall_s']:.0f} s)")

@@ -12,6 +12,7 @@ figures and RESULTS.md are drawn from it alone.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import subprocess
 import time
@@ -21,7 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sim_warehouse.config import load_preset
+from sim_warehouse.config import ConfigError, load_preset
 from sim_warehouse.stats import mean_ci
 from sim_warehouse.theory import warehouse_analysis
 from wms_tools.experiments.report import HEAVY_BAR, half_width
@@ -64,6 +65,8 @@ class Plan:
     optimum_updates: int = 150  # PPO on config/small.yaml against ./wms optimal's optimum
     optimum_copies: int = 1024  # evaluation: copies x slots (after a warm-up of slots / 6)
     optimum_slots: int = 1800
+    checkpoint_every: int = 25  # a run's epochs (dl) or rounds (fl) between checkpoints:
+    #                             what a stopped reproduction loses per run (--resume)
 
     def updates(self, episodes: int, episode_slots: int, omega: int = 1,
                 other_slots: int = 0) -> int:
@@ -89,11 +92,14 @@ MIXED = "mixed_fleets"   # config/mixed_fleets.yaml: 6, 10 and 14 robots
 
 def train_job(preset: str, mode: str, seed: int, plan: Plan, omega: int, m_bar: int,
               out: Path, network: str = "mlp", episodes: int | None = None,
-              warm_start: str | None = None, warm_start_iterations: int = 12) -> dict:
+              warm_start: str | None = None, warm_start_iterations: int = 12,
+              resume: bool = False) -> dict:
     """One training run of all warehouses (a separate process, wms_scheduler.training's
     driver): saves the checkpoints under `out` and returns the per-episode logs. network
     "per_robot" observes "per_robot" too (weights shared over robots: any fleet size).
-    warm_start: a heuristic the agents imitate first (wms_scheduler.imitation's defaults)."""
+    warm_start: a heuristic the agents imitate first (wms_scheduler.imitation's defaults).
+    resume: go on from out's checkpoints (training's resume is exact: the same run as one
+    never stopped); a finished run is read back without training."""
     import torch
 
     from fed_server.rounds import FedConfig
@@ -117,9 +123,10 @@ def train_job(preset: str, mode: str, seed: int, plan: Plan, omega: int, m_bar: 
     run = TrainingRun(configs, ppo, plan.envs, seed, observation, mode=mode,
                       fed=FedConfig(m_bar=m_bar, local_epochs=omega, seed=seed),
                       updates=updates, warm_start=imitation)
-    learners, _, _ = train(run, out, checkpoint_every=0)
+    learners, _, _ = train(run, out, resume=resume, checkpoint_every=plan.checkpoint_every)
     return {"preset": preset, "network": network, "mode": mode, "seed": seed, "omega": omega,
             "m_bar": m_bar, "dir": str(out), "updates": updates, "warm_start": warm_start,
+            "resumed": resume,
             "episodes": min(ln.episodes for ln in learners),
             "env_steps": sum(ln.agent.steps for ln in learners),
             "wall_s": time.monotonic() - start,
@@ -216,15 +223,18 @@ def plan_jobs(preset: str, plan: Plan) -> list[Job]:
     return sorted(jobs, key=lambda j: -j.episodes * (5 if j.network == "per_robot" else 1))
 
 
-def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
+def run(preset: str, plan: Plan, out: Path, progress=None, resume: bool = False) -> dict:
     """Train, evaluate, and return the results (figures and RESULTS.md come from them).
-    progress(done, total, eta_s) after each finished training run."""
+    progress(done, total, eta_s) after each finished training run. resume: go on with
+    out's stopped reproduction (its plan.json must hold this plan): every training run
+    resumes from its checkpoints."""
     import torch
 
     # one thread: these networks are small, and torch's thread pool spinning against the
     # training processes made the evaluation 30x slower
     torch.set_num_threads(1)
     started = time.monotonic()
+    commits = _stamp_plan(out, preset, plan, resume)
     jobs = plan_jobs(preset, plan)
     done = []
     workers = min(len(jobs) + 1, max(1, len(os.sched_getaffinity(0))))
@@ -234,7 +244,8 @@ def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
             futures.append(pool.submit(optimum_job, plan, out / "models" / "small_optimum"))
         futures += [pool.submit(train_job, j.preset, j.mode, j.seed, plan, j.omega, j.m_bar,
                                 out / "models" / j.dir_name, j.network, j.episodes,
-                                j.warm_start, plan.warm_start_iterations) for j in jobs]
+                                j.warm_start, plan.warm_start_iterations, resume)
+                    for j in jobs]
         for f in as_completed(futures):
             done.append(f.result())
             if progress:
@@ -244,6 +255,7 @@ def run(preset: str, plan: Plan, out: Path, progress=None) -> dict:
     train_s = time.monotonic() - started
     configs = load_preset(preset)
     results: dict = {"preset": preset, "plan": dataclasses.asdict(plan), "commit": _commit(),
+                     "trained_on_commits": commits,
                      "train_wall_s": train_s, "sections": list(plan.sections),
                      "warehouses": [c.name for c in configs]}
     optimum = [j for j in done if j["mode"] == "optimum"]
@@ -358,6 +370,30 @@ def rederive(results: dict, preset: str) -> dict:
             section["quality"] = _quality(section["evaluation"], load_preset(section["preset"]))
     results["report_commit"] = _commit()
     return results
+
+
+def _stamp_plan(out: Path, preset: str, plan: Plan, resume: bool) -> list[str]:
+    """out/plan.json: the preset and plan a reproduction trains with, and the commits it
+    ran on (one per start). A resumed one must have the same preset and plan: its runs
+    would otherwise mix two budgets. ConfigError of one line if not."""
+    path = out / "plan.json"
+    stamp = {"preset": preset, "plan": json.loads(json.dumps(dataclasses.asdict(plan)))}
+    commits: list[str] = []
+    if resume and path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except ValueError as e:
+            raise ConfigError(f"--resume: {path}: {e}") from None
+        if {k: old.get(k) for k in stamp} != stamp:
+            differ = sorted(k for k, v in stamp["plan"].items()
+                            if old.get("plan", {}).get(k) != v)
+            raise ConfigError(f"--resume: {out} was started with another preset or plan "
+                              f"(differs in: {', '.join(differ) or 'preset'})")
+        commits = list(old.get("commits", []))
+    commits.append(_commit())
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({**stamp, "commits": commits}, indent=1))
+    return commits
 
 
 def _commit() -> str:

@@ -46,6 +46,9 @@ METADATA_KEY = "serialized_metadata"
 #: rosbag2_storage BagMetadata::version in Jazzy.
 METADATA_VERSION = 9
 STORAGE_IDENTIFIER = "mcap"
+#: a bag directory's metadata file and its top-level key (rosbag2_storage MetadataIo)
+BAG_METADATA_FILE = "metadata.yaml"
+BAG_METADATA_KEY = "rosbag2_bagfile_information"
 RULE = "=" * 80
 
 #: what an MCAP file starts and, once closed, ends with
@@ -563,12 +566,33 @@ class BagWriter:
         self._writer.add_metadata(METADATA_NAME, {METADATA_KEY: text})
         self._writer.finish()
         self._stream.close()
+        write_bag_metadata(self.path, text)
 
     def __enter__(self) -> BagWriter:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def write_bag_metadata(recording: Path, serialized: str) -> Path | None:
+    """metadata.yaml beside the recording, as `ros2 bag record` writes it, so its directory
+    is a rosbag2 bag (`ros2 bag info DIR`, rosbags' Reader): `serialized_metadata` under
+    the `rosbag2_bagfile_information` key. Never over another recording's: a directory
+    holds one bag; None then."""
+    path = recording.with_name(BAG_METADATA_FILE)
+    document = f"{BAG_METADATA_KEY}:\n" + "".join(
+        f"  {line}\n" if line else "\n" for line in serialized.splitlines())
+    if path.exists():
+        try:
+            ours = yaml.safe_load(path.read_text())[BAG_METADATA_KEY]["relative_file_paths"] \
+                == [recording.name]
+        except (OSError, yaml.YAMLError, KeyError, TypeError):
+            ours = False
+        if not ours:
+            return None
+    path.write_text(document)
+    return path
 
 
 # --------------------------------------------------------------------------- reading
