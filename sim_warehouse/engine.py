@@ -22,7 +22,7 @@ engine of the same configs goes on exactly where the saved one was.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -32,6 +32,7 @@ from .config import WarehouseConfig
 from .kinds import IDLE, RETRIEVAL, STORAGE
 from .queues import Dispatch, TaskQueues
 from .state_file import rng_state, set_rng_state
+from .trace import ArrivalTrace
 from .view import RobotArrays, SlotView, build_view
 
 _EPS_S = 1e-9  # a task ending exactly on a slot boundary frees its robot at that boundary
@@ -68,7 +69,10 @@ class StepResult(NamedTuple):
 
 
 class BatchEngine:
-    def __init__(self, configs: list[WarehouseConfig], seed: int = 0):
+    def __init__(self, configs: list[WarehouseConfig], seed: int = 0,
+                 traces: Sequence[ArrivalTrace] | None = None):
+        """traces: one per warehouse, its recorded arrivals instead of Poisson draws
+        (sim_warehouse.trace); the random stream then draws no arrivals."""
         if not configs:
             raise ValueError("BatchEngine needs at least one warehouse config")
         first = configs[0]
@@ -91,6 +95,12 @@ class BatchEngine:
         # exponential model: the same mean as the long-run route model
         self.exp_mean_s = mean_route[:, None] / self.speed + self.pick_place
         self.rng = np.random.default_rng(seed)
+        if traces is not None:
+            if len(traces) != len(configs):
+                raise ValueError(f"{len(traces)} arrival traces for {len(configs)} warehouses")
+            for trace, cfg in zip(traces, configs):
+                trace.check(cfg)
+        self.traces = None if traces is None else list(traces)
         # slot numbers, simulated time and task ids run on across episodes
         self.slot = 0
         self.next_task_id = np.ones(self.n, np.int64)
@@ -220,16 +230,20 @@ class BatchEngine:
 
     def _arrive(self, start_s: float) -> tuple[np.ndarray, _ArrivalFields]:
         """(N, 2) arrival counts, and the new tasks' env, task, kind, row, col, arrival_s."""
-        counts = self.rng.poisson(self.rate * self.slot_s)  # (N, 2)
-        total = int(counts.sum())
-        env = np.repeat(np.repeat(np.arange(self.n), 2), counts.ravel())
-        kind = np.repeat(np.tile([STORAGE, RETRIEVAL], self.n), counts.ravel())
-        row = self.rng.integers(1, self.layout.P + 1, size=total)
-        col = self.rng.integers(1, self.layout.Q + 1, size=total)
-        offset = self.rng.random(total) * self.slot_s
+        if self.traces is not None:
+            counts, env, kind, row, col, offset = self._recorded()
+        else:
+            counts = self.rng.poisson(self.rate * self.slot_s)  # (N, 2)
+            total = int(counts.sum())
+            env = np.repeat(np.repeat(np.arange(self.n), 2), counts.ravel())
+            kind = np.repeat(np.tile([STORAGE, RETRIEVAL], self.n), counts.ravel())
+            row = self.rng.integers(1, self.layout.P + 1, size=total)
+            col = self.rng.integers(1, self.layout.Q + 1, size=total)
+            offset = self.rng.random(total) * self.slot_s
         # FCFS needs each queue's new tasks in time order; group order is (env, kind)
         order = np.lexsort((offset, kind, env))
         env, kind, row, col, offset = env[order], kind[order], row[order], col[order], offset[order]
+        total = len(env)
         # task ids count up per warehouse, in the order the tasks are listed
         per_env = counts.sum(1)
         first_of_env = np.repeat(np.cumsum(per_env) - per_env, per_env)
@@ -237,6 +251,19 @@ class BatchEngine:
         self.next_task_id += per_env
         return counts, (env, task, kind, row.astype(np.int16), col.astype(np.int16),
                         start_s + offset)
+
+
+    def _recorded(self) -> tuple[np.ndarray, ...]:
+        """This slot's arrivals from the traces: counts, env, kind, row, col, offset."""
+        parts = [(m, tr, tr.at(self.slot)) for m, tr in enumerate(self.traces or [])]
+        kind = np.concatenate([tr.kind[s] for _m, tr, s in parts]).astype(np.int64)
+        env = np.concatenate([np.full(s.stop - s.start, m) for m, _tr, s in parts])
+        counts = np.zeros((self.n, 2), np.int64)
+        np.add.at(counts, (env, kind - 1), 1)
+        return (counts, env.astype(np.int64), kind,
+                np.concatenate([tr.row[s] for _m, tr, s in parts]).astype(np.int64),
+                np.concatenate([tr.col[s] for _m, tr, s in parts]).astype(np.int64),
+                np.concatenate([tr.offset_s[s] for _m, tr, s in parts]))
 
 
 _ArrivalFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]

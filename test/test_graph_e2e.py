@@ -57,6 +57,20 @@ def test_launch_paper_records_every_topic(tmp_path):
         assert activity["arrived"] == arrived[f"/warehouse_{w}/report"] > 0
         assert activity["arrived"] == (activity["completed"] + activity["waiting_at_end"]
                                        + activity["in_service_at_end"])
+    # what-if: the recorded arrivals through the recorded policy give the recorded run
+    # exactly; through another, the same tasks
+    what_if = subprocess.run([str(ROOT / "wms"), "evaluate", "--trace", str(tmp_path),
+                              "--policy", "fcfs_fastest", "--against", "random", "--json"],
+                             env=env, capture_output=True, text=True, timeout=120)
+    assert what_if.returncode == 0, what_if.stderr
+    replays = json.loads(what_if.stdout)["warehouses"]
+    assert [w["warehouse"] for w in replays] == ["warehouse_1", "warehouse_2", "warehouse_3"]
+    for w in replays:
+        assert w["slots"] == SLOTS - 1
+        for key, diff in w["policy_minus_recorded"].items():
+            assert abs(diff) < 1e-9, (w["warehouse"], key, diff)
+        assert w["against"]["arrived"] == w["recorded"]["arrived"] > 0
+    assert any(abs(w["against_minus_recorded"]["time_avg_queue"]) > 1e-6 for w in replays)
 
 
 @pytest.mark.ros

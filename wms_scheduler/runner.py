@@ -13,6 +13,7 @@ import numpy as np
 from sim_warehouse.config import WarehouseConfig
 from sim_warehouse.engine import BatchEngine, StepResult
 from sim_warehouse.kinds import IDLE
+from sim_warehouse.trace import ArrivalTrace
 from sim_warehouse.view import action_mask
 
 from .policies import Policy
@@ -60,10 +61,12 @@ def slot_waiting_time_average(step: StepResult, start_s: float, slot_s: float) -
 
 def run_policy(configs: list[WarehouseConfig], policy: Policy, slots: int, seed: int,
                reward_cfg: RewardConfig | None = None, warmup: int = 0,
-               keep_records: bool = False) -> tuple[RunSummary, list[SlotRecord]]:
-    """Run `slots` slots (statistics skip the first `warmup`) from empty warehouses."""
+               keep_records: bool = False, traces: list[ArrivalTrace] | None = None,
+               ) -> tuple[RunSummary, list[SlotRecord]]:
+    """Run `slots` slots (statistics skip the first `warmup`) from empty warehouses.
+    traces: each warehouse's recorded arrivals instead of Poisson ones (what-if)."""
     reward_cfg = reward_cfg or RewardConfig()
-    engine = BatchEngine(configs, seed=seed)
+    engine = BatchEngine(configs, seed=seed, traces=traces)
     n = engine.n
     records: list[SlotRecord] = []
     q_sum = np.zeros(n)

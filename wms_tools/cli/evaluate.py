@@ -112,6 +112,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--against", metavar="NAME_OR_PATH",
                    help="a second policy on the same episodes: the paired difference (policy "
                         "- this one) of the queues per episode, with its 95%% CI")
+    p.add_argument("--trace", metavar="BAG",
+                   help="what-if on a recording: replay its arrivals (times, kinds, blocks) "
+                        "through --policy (and --against) on the same fleet, beside what the "
+                        "recorded policy did; --preset names the layout and fleet it ran "
+                        "with; --episodes, --rates and --warmup do not apply")
     p.add_argument("--threads", type=int, default=1, help="torch threads for a checkpoint")
     p.add_argument("--json", action="store_true", help="print one JSON object and nothing else")
     return p
@@ -254,7 +259,95 @@ def _print_table(result: dict) -> None:
                   "it with the time average (see --help).", highlight=False)
 
 
+_TRACE_KEYS = ("time_avg_queue", "mean_queue", "mean_wait_s", "throughput_per_min",
+               "utilization", "mean_reward", "arrived", "completed")
+
+
+def run_trace(args) -> dict:
+    """--trace: the recording's arrivals through --policy (and --against) on each recorded
+    warehouse, beside the recorded run's own statistics (wms_tools.recording.recorded_run)."""
+    import torch
+
+    from wms_scheduler.runner import run_policy
+    from wms_tools.recording.recorded_run import check_fleet, recorded_runs
+
+    if args.rates is not None:
+        raise ConfigError("--rates: does not apply with --trace (the recorded arrivals are "
+                          "replayed)")
+    torch.set_num_threads(args.threads)
+    reward_cfg = RewardConfig(args.reward)
+    runs = recorded_runs(args.trace, reward_cfg)
+    by_name = {c.name: c for c in load_preset(args.preset)}
+    out = []
+    for ns, rec in runs.items():
+        cfg = by_name.get(ns.strip("/")) or next(
+            (c for c in by_name.values() if c.warehouse_id == rec.warehouse_id), None)
+        if cfg is None:
+            raise ConfigError(f"--preset {args.preset}: no warehouse {ns.strip('/')!r} "
+                              f"(the recording's warehouse {rec.warehouse_id})")
+        if args.warehouse is not None and cfg.warehouse_id != args.warehouse:
+            continue
+        check_fleet(rec, cfg)
+        entry = {"warehouse": cfg.name, "namespace": ns, "slots": rec.summary.slots,
+                 "recorded": _summary(rec.summary)}
+        seed = evaluation_seed(args.seed)
+        for role, spec in (("policy", args.policy), ("against", args.against)):
+            if spec is None:
+                continue
+            (policy,), _ = resolve(spec, [cfg], seed=seed, acting=args.acting)
+            replay, _ = run_policy([cfg], policy, rec.summary.slots, seed, reward_cfg,
+                                   traces=[rec.trace])
+            entry[role] = _summary(replay)
+            entry[f"{role}_minus_recorded"] = {k: entry[role][k] - entry["recorded"][k]
+                                               for k in _TRACE_KEYS}
+        out.append(entry)
+    return {"trace": str(args.trace), "policy": args.policy, "against": args.against,
+            "acting": args.acting, "preset": str(args.preset), "seed": args.seed,
+            "reward": vars(reward_cfg), "warehouses": out}
+
+
+def _summary(s) -> dict:
+    return {k: float(getattr(s, k)[0]) for k in _TRACE_KEYS}
+
+
+def _print_trace(result: dict) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(title=f"wms evaluate --trace {escape(result['trace'])}: the recorded "
+                        f"arrivals through {escape(result['policy'])}"
+                        + (f" and {escape(result['against'])}" if result["against"] else ""))
+    for col in ("warehouse", "run", "time-avg queue", "- recorded", "wait [s]", "util."):
+        table.add_column(escape(col), justify="left" if col in ("warehouse", "run")
+                         else "right", no_wrap=True)
+    for w in result["warehouses"]:
+        for role, label in (("recorded", "recorded"), ("policy", result["policy"]),
+                            ("against", result["against"])):
+            if role not in w:
+                continue
+            r, d = w[role], w.get(f"{role}_minus_recorded")
+            table.add_row(w["warehouse"] if role == "recorded" else "", escape(str(label)),
+                          f"{r['time_avg_queue']:.3f}",
+                          "" if d is None else f"{round(d['time_avg_queue'], 3) + 0.0:+.3f}",
+                          f"{r['mean_wait_s']:.2f}", f"{r['utilization']:.3f}")
+        table.add_section()
+    console = Console()
+    console.print(table)
+    console.print("One replay of the recorded day per policy: the same tasks at the same "
+                  "times, so the difference is the policy's alone (no interval: one day); "
+                  "'- recorded': the replay's time-average queue minus the recorded run's.",
+                  highlight=False)
+
+
 def _prepare_and_run(args: argparse.Namespace) -> int:
+    if args.trace is not None:
+        try:
+            result = run_trace(args)
+        except ValueError as exc:       # ConfigError, RecordingError, the loader's reasons
+            raise ConfigError(str(exc)) from exc
+        print_result(result, args.json, _print_trace)
+        return 0
     try:
         prepared = prepare(args)
     except ValueError as exc:           # ConfigError and the checkpoint loader's reasons
