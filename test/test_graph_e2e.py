@@ -6,11 +6,14 @@ import json
 import subprocess
 from collections import Counter
 
+import numpy as np
 import pytest
 import yaml
 from graph_util import ROOT, graph_env
 from mcap.reader import make_reader
 from mcap_ros2.reader import read_ros2_messages
+
+from sim_warehouse.config import load_preset
 
 SLOTS = 120
 
@@ -71,6 +74,24 @@ def test_launch_paper_records_every_topic(tmp_path):
             assert abs(diff) < 1e-9, (w["warehouse"], key, diff)
         assert w["against"]["arrived"] == w["recorded"]["arrived"] > 0
     assert any(abs(w["against_minus_recorded"]["time_avg_queue"]) > 1e-6 for w in replays)
+    # a twin from the recording: the preset's truth within the estimates' intervals
+    twin = tmp_path / "twin.yaml"
+    cal = subprocess.run([str(ROOT / "wms"), "calibrate", str(tmp_path), "-o", str(twin),
+                          "--policy", "fcfs_fastest", "--json"], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert cal.returncode == 0, cal.stderr
+    truth = {c.name: c for c in load_preset("paper")}
+    for w, cfg in zip(json.loads(cal.stdout)["warehouses"], load_preset(twin)):
+        real = truth[w["warehouse"]]
+        for kind, rate in (("storage", real.rate_storage_per_min),
+                           ("retrieval", real.rate_retrieval_per_min)):
+            lo, hi = w["rates"][kind]["ci95"]
+            assert lo <= rate <= hi, (w["warehouse"], kind, rate, lo, hi)
+        assert cfg.fleet == real.fleet
+        np.testing.assert_allclose(cfg.speeds_mps, real.speeds_mps, rtol=1e-4)
+        np.testing.assert_allclose(cfg.pick_place_s, real.pick_place_s, atol=1e-3)
+        for key in ("time_avg_queue", "mean_wait_s"):
+            assert w["validation"][key]["recorded_within_range"], (w["warehouse"], key)
 
 
 @pytest.mark.ros

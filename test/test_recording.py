@@ -659,6 +659,14 @@ def test_info_reads_a_bag_directory_and_accounts_for_its_tasks(tmp_path, capsys)
     assert report.main([str(bag_dir), "-o", str(tmp_path / "plots")]) == 0
     assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
         "queue.png", "utilisation.png", "waiting.png"]   # no federation: no rounds.png
+    # ./wms calibrate never overwrites a preset
+    from wms_tools.cli import calibrate
+
+    (tmp_path / "twin.yaml").write_text("keep")
+    assert calibrate.main([str(bag_dir), "-o", str(tmp_path / "twin.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "exists, not overwriting" in err and len(err.strip().splitlines()) == 1
+    assert (tmp_path / "twin.yaml").read_text() == "keep"
     # not a bag: one line, exit 2
     (bag_dir / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
     assert info.main([str(bag_dir)]) == 2

@@ -18,6 +18,7 @@ COMMANDS = {
     "replay": "republish an MCAP recording, as `ros2 bag play` does",
     "info": "what a recording holds, as `ros2 bag info` prints it, and fed_wms's activity",
     "report": "PNG plots of a run from its recording: queues, utilisation, waits, rounds",
+    "calibrate": "a digital twin from a recording: rates, fleet, speeds, as a preset",
     "recover": "make a recording whose recorder was killed readable, as `mcap recover` does",
     "analyze": "queueing theory of a preset: mu_k, rho, eqs 1 and 6-8, the exact CTMC",
     "train": "train the PPO agents, federated (FedAvg) or each alone (DL)",

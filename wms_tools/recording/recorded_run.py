@@ -2,7 +2,8 @@
 
 From a bag's reports alone, for each warehouse: its arrivals as a
 sim_warehouse.trace.ArrivalTrace (the tasks listed in report t + 1 arrived during slot t),
-its fleet as recorded, and the run's statistics with the definitions of
+its fleet as recorded, each completed task's service (robot, start, block, time: what
+`./wms calibrate` fits), and the run's statistics with the definitions of
 wms_scheduler.runner.RunSummary (queue after each decision, time average, wait from
 arrival to dispatch, throughput, utilisation, reward), so `./wms evaluate --trace BAG`
 sets another policy's replay of the same arrivals beside what the recorded policy did, like
@@ -33,8 +34,12 @@ class RecordedRun(NamedTuple):
     slot_s: float
     speeds_mps: np.ndarray     # (K,) as recorded, fleet order
     pick_place_s: np.ndarray   # (K,)
+    robot_types: np.ndarray    # (K,) RobotStatus.TYPE_*
     trace: ArrivalTrace
     summary: RunSummary        # of the recorded slots, N = 1
+    services: dict[str, np.ndarray]
+    """each completed task: robot, kind, start_row, start_col (where its robot stood at
+    dispatch; 0, 0 the stations), item_row, item_col, service_s"""
 
 
 def _stamp_s(t) -> float:
@@ -71,6 +76,9 @@ def _run(ns: str, reports: list, reward_cfg: RewardConfig) -> RecordedRun:
     dispatched = np.zeros((n, 2), np.int64)
     waits: list[float] = []
     completed = 0
+    blocks: dict[int, tuple[int, int]] = {}
+    dispatched_at: dict[int, int] = {}
+    services: list[tuple] = []
     for t in range(n):
         now, nxt = reports[t], reports[t + 1]
         for a in now.arrivals if t == 0 else ():
@@ -80,7 +88,7 @@ def _run(ns: str, reports: list, reward_cfg: RewardConfig) -> RecordedRun:
                    for a in nxt.arrivals]
         for task, kind, row, col, at in arrived:
             trace_rows.append((t, kind, row, col, at - t * slot_s))
-            arrival_s[task] = at
+            arrival_s[task], blocks[task] = at, (row, col)
         q_after[t] = nxt.queue_storage + nxt.queue_retrieval - len(arrived)
         q_time[t] = q_after[t] + sum(end - at for *_x, at in arrived) / slot_s
         new = {task for task, *_x in arrived}
@@ -88,9 +96,17 @@ def _run(ns: str, reports: list, reward_cfg: RewardConfig) -> RecordedRun:
         for w in now.waiting:
             if w.task_id not in left and w.task_id not in new:   # dispatched at slot t
                 dispatched[t, w.kind - 1] += 1
+                dispatched_at[w.task_id] = t
                 waits.append(t * slot_s - arrival_s.get(w.task_id, _stamp_s(w.arrival_stamp)))
         busy[t] = sum(r.task_id != 0 for r in nxt.robots) + len(nxt.completions)
         completed += len(nxt.completions)
+        for c in nxt.completions:
+            d = dispatched_at.get(c.task_id)
+            if d is None or c.task_id not in blocks or c.robot_id >= k:
+                continue   # dispatched before the recording's tasks could be followed
+            at = reports[d].robots[c.robot_id]
+            services.append((c.robot_id, c.kind, at.block_row, at.block_col,
+                             *blocks[c.task_id], c.service_s))
     slot, kind, row, col, offset = (zip(*trace_rows) if trace_rows else ([],) * 5)
     trace = ArrivalTrace.of(slot, kind, row, col, offset, n)
     rewards = _rewards(reward_cfg, dispatched, reports[1:])
@@ -103,7 +119,12 @@ def _run(ns: str, reports: list, reward_cfg: RewardConfig) -> RecordedRun:
         arrived=np.array([len(trace.slot)]), completed=np.array([completed]))
     speeds = np.array([r.speed_mps for r in first.robots], np.float64)
     pick = np.array([r.pick_place_s for r in first.robots], np.float64)
-    return RecordedRun(ns, int(first.warehouse_id), slot_s, speeds, pick, trace, summary)
+    types = np.array([r.robot_type for r in first.robots], np.int64)
+    columns = ("robot", "kind", "start_row", "start_col", "item_row", "item_col",
+               "service_s")
+    table = np.array(services, np.float64).reshape(-1, len(columns))
+    return RecordedRun(ns, int(first.warehouse_id), slot_s, speeds, pick, types, trace,
+                       summary, {c: table[:, i] for i, c in enumerate(columns)})
 
 
 def _rewards(cfg: RewardConfig, dispatched: np.ndarray, later: list) -> np.ndarray:
@@ -122,7 +143,7 @@ def check_fleet(run: RecordedRun, cfg: WarehouseConfig) -> None:
     length, robots' speeds and pick-and-place times, in fleet order)."""
     same = (abs(run.slot_s - cfg.slot_s) < 1e-6 and len(run.speeds_mps) == cfg.n_robots
             and np.allclose(run.speeds_mps, cfg.speeds_mps, rtol=1e-5)
-            and np.allclose(run.pick_place_s, cfg.pick_place_s, rtol=1e-5))
+            and np.allclose(run.pick_place_s, cfg.pick_place_s, rtol=1e-5, atol=1e-3))
     if not same:
         raise ConfigError(f"{run.namespace}: the recording's fleet ({len(run.speeds_mps)} "
                           f"robots, slot {run.slot_s} s) is not {cfg.name}'s of the preset "
