@@ -9,13 +9,15 @@ readers of the global have acknowledged it (at most ACK_WAIT_S), so a WMS holds 
 model before it hears of the next round. `/fed/status` (std_msgs/String, latched) carries
 ``core.status()`` as JSON after every announcement, update and round.
 
-The initial model (version 0) is a fresh ``PPO(observation_size(observation, n_robots),
-[3] * n_robots, PPOConfig(seed=init_seed, network=network))``, so every WMS starts from the
-same weights (``wms_scheduler.federated.server_initial_model``: the agent decides what
-travels; the core sees named arrays only), or with `initial_model` set the policy and value
-weights of that checkpoint, a trained model to federate on from: read without unpickling
-(a parameter anyone on the domain can set) and refused, one line naming what differs, when
-it does not fit that agent. With `checkpoint` set the server resumes from it
+The initial model (version 0) comes from the file `initial_model` names, read without
+unpickling (a parameter anyone on the domain can set) and without building an agent: the
+server knows no PPO and imports no torch. The file is a trained model or checkpoint of the
+WMS (its policy and value weights, ``wms_scheduler.agent_weights.model_file_weights``; by
+default the committed ``docs/results/model/paper.npz``) or named arrays a launcher wrote
+(``fed_server.weights.save_named_arrays``: ``./wms launch --mode fl`` writes a fresh agent's
+seeded with its seed, ``wms_tools.launch.graph.write_version_0``). Its architecture is the
+federation's: a WMS whose agent differs refuses the global and is refused in turn (the
+launcher checks the fit before any node starts). With `checkpoint` set the server resumes from it
 (same round, same selection, the global it held) and saves it at every round boundary;
 `rounds` > 0 exits 0 after that many rounds. `keys_dir` holds `fed_server.key` and
 `allowed_keys` (`./wms keys`); empty runs unsigned (digest checks only).
@@ -27,9 +29,9 @@ import json
 import sys
 import time
 from collections import Counter
+from pathlib import Path
 
 import rclpy
-import torch
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.task import Future
@@ -39,15 +41,18 @@ from wms_msgs.msg import FedRound, ModelWeights
 from fed_server.rounds import FedServerCore, RoundResult
 from fed_server.server_params import FED_PARAMS, SERVER_PARAMS, ServerParams
 from fed_server.validation import default_max_bytes
-from fed_server.weights import warehouse_sender
+from fed_server.weights import Architecture, load_named_arrays, warehouse_sender
 from ros_adapters import qos
 from ros_adapters.convert_fed import check_fits, msg_to_weights, round_to_msg, weights_to_msg
 from ros_adapters.node_main import run_node
 from ros_adapters.once_logger import OnceLogger
 from ros_adapters.params import declare, validate_on_set
-from wms_scheduler.federated import INITIAL_MODEL_PARAMS, server_initial_model
+from sim_warehouse.config import ConfigError
+from wms_scheduler.agent_weights import model_file_weights
 
-NODE_DEFAULTS = {**FED_PARAMS, **SERVER_PARAMS, **INITIAL_MODEL_PARAMS}
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "docs" / "results" / "model" / "paper.npz"
+"""version 0 when `initial_model` is not set: the committed model of the paper preset"""
+NODE_DEFAULTS = {**FED_PARAMS, **SERVER_PARAMS, "initial_model": str(DEFAULT_MODEL)}
 TICK_S = 0.05
 ACK_WAIT_S = 1.0
 """longest wait for the global's readers to acknowledge it before the next announcement
@@ -56,11 +61,22 @@ EXIT_GRACE_S = 5.0
 """after the last round, longest wait for the readers to acknowledge the last global"""
 
 
+def initial_model(path) -> tuple[Architecture, dict]:
+    """Version 0 from the file ``path``: named arrays or a WMS model (see the module);
+    ConfigError of one line naming the file when it is neither."""
+    if not isinstance(path, str) or not path:
+        raise ConfigError(f"initial_model: {path!r}: expected a model or named-arrays file")
+    try:
+        named = load_named_arrays(path)
+        return named if named is not None else model_file_weights(path)
+    except ValueError as e:
+        raise ConfigError(f"initial_model: {e}") from None
+
+
 def make_core(p: dict) -> FedServerCore:
     """The core from the node's parameters (flat names); ConfigError naming a bad value."""
     server = ServerParams.from_params(p)
-    torch.set_num_threads(1)  # only builds the initial model; the cores are shared
-    architecture, initial_weights = server_initial_model(p)
+    architecture, initial_weights = initial_model(p.get("initial_model", str(DEFAULT_MODEL)))
     check_fits(architecture)  # the wire format's bound (ModelWeights.msg)
     return server.core(architecture, initial_weights)
 

@@ -5,9 +5,10 @@ built from them.
     core = params.core(architecture, initial_weights)   # the model is the WMS's to build
 
 ``flat`` holds ROS-style names: ``fed.<field>`` for every :class:`FedConfig` field
-(:data:`FED_PARAMS`) and the node's :data:`SERVER_PARAMS`. The initial model's parameters
-(fleet size, observation, network, seed) belong to the agent
-(``wms_scheduler.federated.server_initial_model``): the server only sees named arrays.
+(:data:`FED_PARAMS`) and the node's :data:`SERVER_PARAMS`. The initial model belongs to
+the agent: the node reads it from a file as named arrays (fed_server/node.py
+``initial_model``), which a launcher writes for a fresh agent
+(``wms_scheduler.federated.server_initial_model``); the server builds no agent.
 Every error is a ConfigError of one line naming the parameter and its value.
 """
 

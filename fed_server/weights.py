@@ -17,6 +17,10 @@ Digest (``ModelWeights.compute_digest``): sha256, hex, over the concatenation of
 where integers are little-endian and ``str(s)`` is ``u32(len(utf8)) + utf8``. Length
 prefixes make the encoding unambiguous (no two field lists hash the same bytes).
 ``header``, ``digest``, ``key_id`` and ``signature`` are not covered.
+
+A model as named arrays on disk (:func:`save_named_arrays`, :func:`load_named_arrays`): a
+state file (sim_warehouse.state_file, no pickle) of the arrays and a JSON document with the
+architecture id and the arrays' order; what a launcher writes as a fed_server's version 0.
 """
 
 from __future__ import annotations
@@ -24,12 +28,15 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import os
 import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
+
+from sim_warehouse import state_file
 
 if TYPE_CHECKING:  # a type only: reading weights needs no cryptography
     from fed_server.signing import SigningKey
@@ -197,3 +204,33 @@ def _str(s: str) -> bytes:
     b = s.encode("utf-8", "surrogatepass")
     return struct.pack("<I", len(b)) + b
 
+
+
+NAMED_ARRAYS_FORMAT = "fed_wms named arrays"
+
+
+def save_named_arrays(path: str | os.PathLike, architecture_id: str,
+                      arrays: Mapping[str, np.ndarray]) -> None:
+    """Write a model as named float32 arrays and its architecture id, atomically."""
+    state_file.save(path, {"format": NAMED_ARRAYS_FORMAT, "version": 1,
+                           "architecture_id": architecture_id, "names": list(arrays)},
+                    {k: np.asarray(v, dtype=np.float32) for k, v in arrays.items()})
+
+
+def load_named_arrays(path: str | os.PathLike) -> tuple[Architecture, dict[str, np.ndarray]] | None:
+    """The architecture and arrays of a :func:`save_named_arrays` file, in their saved
+    order; None when the file is a state file of another kind (a model, a checkpoint).
+    ValueError (one line, naming the file) when it is unreadable or damaged, or an array
+    is not finite."""
+    meta, z = state_file.load(path)
+    if meta.get("format") != NAMED_ARRAYS_FORMAT:
+        return None
+    names, arch_id = meta.get("names"), meta.get("architecture_id")
+    if meta.get("version") != 1 or not isinstance(arch_id, str) or not isinstance(names, list) \
+            or not names or sorted(map(str, names)) != sorted(z):
+        raise ValueError(f"{str(path)!r}: damaged named arrays (version, id or names)")
+    arrays = {k: np.asarray(z[k], dtype=np.float32) for k in names}
+    bad = [k for k, a in arrays.items() if not np.isfinite(a).all()]
+    if bad:
+        raise ValueError(f"{str(path)!r}: array {bad[0]!r} is not finite")
+    return Architecture.of(arrays, arch_id), arrays

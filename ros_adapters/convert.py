@@ -39,11 +39,11 @@ from sim_warehouse.world import (
     MAX_WAITING,
     Assignment,
     Completions,
+    QueueStats,
     Report,
     Robots,
     Tasks,
 )
-from wms_scheduler.scheduler import QueueStats
 
 INT64_MAX = 2**63 - 1   # ids and counters live in the cores' int64 arrays
 _KIND_TEXT = "a task kind is " + " or ".join(f"{k} ({n})" for k, n in KIND_NAMES.items())

@@ -5,10 +5,12 @@ handlers shut the context down, which ends their spin); run_until_signal serves 
 must finish their work first (the recorder closes its MCAP, replay lets reliable readers
 take the tail). Both go through one core, _main: bad ROS arguments (a malformed
 --params-file) or configuration exit 2 with one line "name: reason", giving up waiting
-(TimeoutError) 1, Ctrl-C and SIGTERM 0, and rclpy is shut down once, by shutdown()."""
+(TimeoutError) 1, Ctrl-C and SIGTERM 0, and rclpy is shut down once, by shutdown().
+Before anything else it fixes glibc's mmap threshold (fix_mmap_threshold)."""
 
 from __future__ import annotations
 
+import ctypes
 import re
 import signal
 import sys
@@ -28,6 +30,25 @@ EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
 _shutdown_lock = threading.Lock()
 # rcl's errors end in the C source locations they passed through: no use to a user
 _C_LOCATION = re.compile(r",? at \S+\.c:\d+")
+_M_MMAP_THRESHOLD = -3   # glibc malloc.h
+MMAP_THRESHOLD_BYTES = 128 * 1024
+"""glibc's default: every allocation this large or larger is an mmap of its own"""
+
+
+def fix_mmap_threshold() -> bool:
+    """Keep glibc's mmap threshold at its default for the whole process (mallopt turns its
+    dynamic adjustment off); False where there is no glibc.
+
+    glibc raises the threshold (up to 32 MB) whenever a large mmapped block is freed, which
+    torch's import and a new agent do; after that Fast DDS's sample buffers (a ModelWeights
+    writer or reader keeps up to 64 of 1.1 MB, ros_adapters/qos.py) come from the heap,
+    zeroed there, so resident from the start: 23 MB of a learning WMS, 406 MB in all
+    against 382 MB with the threshold fixed (./wms bench --only ros). As mmaps they take
+    memory only as samples fill them."""
+    try:
+        return bool(ctypes.CDLL(None).mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
+    except (OSError, AttributeError):   # no C library to load, or not glibc's
+        return False
 
 
 def run_node(name: str, body: Callable[[], None], args=None) -> int:
@@ -53,6 +74,7 @@ def _main(name: str, body: Callable[[], int | None], args, handlers: SignalHandl
           errors: tuple[type[Exception], ...] = ()) -> int:
     """Both mains: init, body, the exit code, and shutdown whatever happened."""
     usage_errors: tuple[type[Exception], ...] = (ConfigError, *errors)
+    fix_mmap_threshold()
     try:
         _init(args, handlers)
         rc = body()

@@ -6,7 +6,7 @@
     queues   TaskQueues: the two FCFS queues (eq 10) and the over-assignment rule
     view     SlotView, RobotArrays, build_view, action_mask: what a policy sees
     engine   BatchEngine: N warehouses stepped together with numpy, one slot at a time
-    world    SimWorld: one warehouse as the node runs it (checks assignments); Report
+    world    SimWorld: one warehouse as the node runs it (checks assignments); Report, QueueStats
     theory   queueing theory: the paper's formulas (eqs 1, 3, 5-8) beside exact values
     stats    mean_ci, batch_means_ci: confidence intervals for simulation output
     state_file  checkpoint files: named arrays + JSON, atomic writes, no pickle; RNG states

@@ -96,6 +96,23 @@ class Assignment(NamedTuple):
     kind: int
 
 
+class QueueStats(NamedTuple):
+    """One QueueState message: the WMS's queues after its decision for a slot, what it
+    dispatched and the slot's reward. Defined with the world's other message types, so the
+    ROS conversions of the sim and the WMS (ros_adapters.convert) need no WMS code."""
+
+    slot: int
+    queue_storage: int
+    queue_retrieval: int
+    dispatched_storage: int
+    dispatched_retrieval: int
+    completed: int
+    free_robots: int
+    reward: float
+    episode: int
+    mean_queue: float
+
+
 def waiting_tasks(engine: BatchEngine, env: int = 0) -> Tasks:
     depth = int(engine.queues.length[env].max())
     task_id, row, col, arrival_s, valid = engine.queues.peek(max(depth, 1))

@@ -80,6 +80,17 @@ def test_ros_section(quick):
         _positive(r[key], f"ros {key}")
     assert r["total_wall_s"] > r["run_s"]
     assert r["missed"] == 0 and r["refused"] == 0
+    # every node kind's memory and start-up (wms_tools/bench/nodes.py), with the limits
+    kinds = r["node_kinds"]
+    assert set(kinds) == {"sim_warehouse", "wms_scheduler (heuristic)",
+                          "wms_scheduler (learn)", "fed_server"}
+    for kind, k in kinds.items():
+        _positive(k["peak_rss_bytes"], f"{kind} peak_rss_bytes")
+        assert k["peak_rss_bytes"] < quick["machine"]["memory_total_bytes"]
+    for kind in ("wms_scheduler (heuristic)", "wms_scheduler (learn)", "fed_server"):
+        _positive(kinds[kind]["startup_s"], f"{kind} startup_s")
+        assert isinstance(kinds[kind]["peak_rss_met"], bool)
+    assert kinds["sim_warehouse"]["startup_s"] is None   # its first line waits for its WMS
 
 
 @pytest.mark.parametrize("model", MODELS)

@@ -17,13 +17,14 @@ from rich.console import Console
 from fed_server.node import make_core
 from sim_warehouse.config import ConfigError, load_preset
 from sim_warehouse.kinds import N_ACTIONS
-from wms_scheduler.agent_weights import agent_weights
+from wms_scheduler.agent_weights import agent_architecture, agent_weights
 from wms_scheduler.federated import server_initial_model, start_learner_from
 from wms_scheduler.observation import observation_size
 from wms_scheduler.policy_factory import POLICY_PARAMS, make_wms_policy
 from wms_scheduler.ppo import PPO, PPOConfig
 from wms_scheduler.trainer import WarehouseLearner, save_checkpoint
 from wms_tools.cli import demo
+from wms_tools.launch.graph import server_version_0
 
 SERVER = {"warehouses": [1, 2, 3], "n_robots": 10, "observation": "paper"}
 
@@ -61,6 +62,7 @@ def test_the_servers_version_0_is_the_models_weights(model_file):
     core = make_core({**SERVER, "initial_model": str(path)})
     assert core.global_weights.round == 0
     assert _equal(core.global_weights.arrays(), agent_weights(agent))
+    assert core.architecture == agent_architecture(agent)
     _, fresh = server_initial_model(SERVER)
     assert not _equal(fresh, agent_weights(agent))   # without it: a new agent's
 
@@ -85,8 +87,8 @@ def test_a_wms_starts_from_the_models_weights_and_statistics(model_file):
 def test_a_model_that_does_not_fit_is_one_line_naming_what_differs(tmp_path, n_robots,
                                                                      network, differs):
     path = _other_model(tmp_path, n_robots, network)
-    with pytest.raises(ConfigError) as e:
-        make_core({**SERVER, "initial_model": str(path)})
+    with pytest.raises(ConfigError) as e:   # the launcher's check: the server builds no agent
+        server_version_0({**SERVER, "initial_model": str(path)})
     assert len(str(e.value).splitlines()) == 1
     assert str(path) in str(e.value) and differs in str(e.value), e.value
 

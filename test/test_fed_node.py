@@ -40,6 +40,7 @@ from wms_scheduler.agent_weights import agent_architecture, agent_update, agent_
 from wms_scheduler.observation import observation_size
 from wms_scheduler.ppo import PPO, PPOConfig
 from wms_tools.cli.keys import create as create_keys
+from wms_tools.launch.graph import write_version_0
 
 N_ROBOTS, OBSERVATION, INIT_SEED = 2, "paper", 5
 
@@ -50,9 +51,22 @@ def agent(seed: int) -> PPO:
                PPOConfig(seed=seed))
 
 
+@pytest.fixture(scope="module", autouse=True)
+def version_0(tmp_path_factory):
+    """The server's version 0 as the launcher writes it: a fresh agent of N_ROBOTS robots
+    seeded with INIT_SEED, as named arrays (the server builds no agent)."""
+    global VERSION_0
+    VERSION_0 = str(write_version_0({"n_robots": N_ROBOTS, "observation": OBSERVATION,
+                                     "init_seed": INIT_SEED},
+                                    tmp_path_factory.mktemp("v0") / "v0.npz"))
+
+
+VERSION_0 = ""
+
+
 def server(**params) -> list[str]:
-    return node_command("fed_server", namespace="/", params_file=None, n_robots=N_ROBOTS,
-                        observation=OBSERVATION, init_seed=INIT_SEED, **params)
+    return node_command("fed_server", namespace="/", params_file=None,
+                        initial_model=VERSION_0, **params)
 
 
 def mean_of(*updates: ModelWeights) -> dict[str, np.ndarray]:
@@ -188,7 +202,7 @@ def test_server_publishes_the_common_init_then_the_exact_mean_signed(tmp_path):
             init = fed.global_version(0)
             arch = agent_architecture(agent(0))
             assert check_global(init, arch, server_pub) is None  # signed by the server
-            # the server builds it on one torch thread; orthogonal init (a QR) differs in
+            # the launcher builds it on one torch thread; orthogonal init (a QR) differs in
             # the last bits between thread counts, so the WMSs must load version 0
             threads = torch.get_num_threads()
             torch.set_num_threads(1)

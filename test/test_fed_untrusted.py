@@ -251,7 +251,7 @@ def test_junk_floods_replays_and_fuzz_cost_the_federation_nothing(tmp_path):
     procs = {
         "server": start(node_command(
             "fed_server", namespace="/", params_file=None, warehouses=[1], fed__m_bar=1,
-            fed__deadline_s=DEADLINE_S, n_robots=10, observation="paper", keys_dir=keys),
+            fed__deadline_s=DEADLINE_S, keys_dir=keys),   # version 0: the committed model
             env, tmp_path / "server.log"),
         "wms": start(node_command(
             "wms_scheduler", namespace=ns, policy="ppo", mode="learn", fed__enabled=True,

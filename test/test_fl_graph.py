@@ -17,6 +17,7 @@ from sim_warehouse.config import load_preset
 from wms_scheduler.federated import FederatedTrainer
 from wms_scheduler.ppo import PPOConfig
 from wms_scheduler.trainer import WarehouseLearner
+from wms_tools.launch.graph import write_version_0
 
 WAREHOUSES = (1, 2)
 ROLLOUT, ROUNDS = 32, 3
@@ -63,7 +64,9 @@ def test_ros_federation_gives_the_in_process_global_models(tmp_path):
         procs.append(start(node_command(
             "fed_server", namespace="/", params_file=None, warehouses=list(WAREHOUSES),
             fed__m_bar=1, fed__local_epochs=1, fed__seed=0, fed__deadline_s=60.0,
-            init_seed=0, n_robots=10, observation="paper", rounds=ROUNDS + 1,
+            initial_model=write_version_0({"n_robots": 10, "observation": "paper",
+                                           "init_seed": 0}, tmp_path / "v0.npz"),
+            rounds=ROUNDS + 1,
             keys_dir=str(keys), checkpoint=str(tmp_path / "server.pt")),
             env, tmp_path / "server.log"))
         for m in WAREHOUSES:
@@ -93,7 +96,7 @@ def test_a_restarted_wms_resumes_from_its_checkpoint_and_the_latest_global_model
     env = graph_env()
     server = start(node_command(
         "fed_server", namespace="/", params_file=None, warehouses=[1], fed__m_bar=1,
-        fed__local_epochs=1, fed__deadline_s=60.0, n_robots=10, observation="paper"),
+        fed__local_epochs=1, fed__deadline_s=60.0),   # version 0: the committed model
         env, tmp_path / "server.log")
     wms_cmd = node_command("wms_scheduler", policy="ppo", mode="learn", fed__enabled=True,
                            checkpoint=str(tmp_path / "w1.pt"), **PPO_PARAMS)

@@ -52,6 +52,9 @@ def test_the_unchanged_copy_keeps_the_contract(tmp_path):
     # a core imports rclpy
     ("wms_scheduler/reward.py", "import rclpy", "The cores import no ROS",
      "wms_scheduler.reward -> rclpy"),
+    # the sim's adapters import the WMS (what moving QueueStats to the world removed)
+    ("ros_adapters/convert.py", "import wms_scheduler.scheduler", "The sim node imports no WMS",
+     "ros_adapters.convert -> wms_scheduler.scheduler"),
     # a command imports another command
     ("wms_tools/cli/analyze.py", "from wms_tools.cli import train", "Commands do not import",
      "wms_tools.cli.analyze -> wms_tools.cli.train"),

@@ -4,7 +4,8 @@
     policies        heuristic policies (view, mask) -> actions: fcfs_fastest, nearest, ...
     observation     encode: SlotView -> float32 observations (paper, rich, per_robot)
     reward          the per-slot reward: eq 11 (paper) or -Q (neg_queue)
-    ppo             PPOConfig, PPO: PPO-clip with invalid-action masking (section III-B)
+    ppo             PPO: PPO-clip with invalid-action masking (section III-B)
+    ppo_config      PPOConfig: its hyperparameters, readable without torch
     networks        the actor-critic networks by name: mlp (Table I), per_robot (any fleet)
     normalize       RunningMeanStd, BlockNormalizer: observation and return statistics
     env             WarehouseVecEnv (batched, for training), the Gymnasium WarehouseEnv
@@ -14,7 +15,8 @@
     acting          how a trained agent acts when deployed (deployed, most_probable, sample)
     checkpoint      a nested state (tensors, arrays, JSON values) as one state file
     federated       FederatedTrainer: FL rounds (Alg. 2) in-process, the server's version 0
-    agent_weights   which of an agent's tensors travel in the federation, and loading them
+    agent_weights   which of an agent's tensors travel in the federation, loading them; a
+                    model file's, read without torch (the fed_server's version 0)
     policy_spec     resolve: a policy from a name, a checkpoint or a run directory; the fit check
     policy_factory  the node's policy from its parameters (heuristic, act, learn, resume)
     evaluation      evaluate: per-episode statistics with CIs on held-out seeds; rho_of

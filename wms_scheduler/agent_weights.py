@@ -4,25 +4,38 @@ The agent decides what it shares: the parameters of its policy and value network
 Alg. 2: theta and phi), as named float32 arrays. Its mask buffer ``valid``, observation
 normaliser, reward scale and optimizer moments stay local (DESIGN section 2). The
 federation (:mod:`fed_server`) sees only the named arrays and the agent's architecture id.
+
+Importing this module loads no torch (the agent brings it): :func:`model_file_weights`
+reads the same arrays from a model file for a process that builds no agent, the
+fed_server's version 0.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from fed_server.client import make_update
 from fed_server.signing import SigningKey
 from fed_server.weights import Architecture, ModelWeights, WeightsError
 
+from . import checkpoint
+
+if TYPE_CHECKING:
+    import torch
+
+SHARED_NETWORKS = ("policy", "value")
+"""the agent's networks (``agent.net.<name>``) whose parameters travel, in this order"""
+
 
 def _shared_parameters(agent) -> dict[str, torch.nn.Parameter]:
     """The parameters that travel, named ``policy.<i>.weight`` etc., in the networks' order."""
     net = agent.net
-    return dict([*net.policy.named_parameters(prefix="policy"),
-                 *net.value.named_parameters(prefix="value")])
+    return dict(item for name in SHARED_NETWORKS
+                for item in getattr(net, name).named_parameters(prefix=name))
 
 
 def agent_weights(agent) -> dict[str, np.ndarray]:
@@ -64,6 +77,30 @@ def load_weights(agent, weights: Mapping[str, np.ndarray]) -> None:
         if not np.isfinite(a).all():
             raise WeightsError(f"tensor {name!r}: not finite")
         arrays[name] = a
+    import torch  # the agent's: already loaded
+
     with torch.no_grad():
         for name, p in params.items():
             p.copy_(torch.from_numpy(arrays[name]).to(p.dtype))
+
+
+def model_file_weights(path: str | os.PathLike) -> tuple[Architecture, dict[str, np.ndarray]]:
+    """The architecture and :func:`agent_weights` of the agent a model or checkpoint file
+    holds (``PPO.state_dict`` or ``policy_state`` under "agent"), read without building the
+    agent: the float32 arrays of its networks' parameters in the state's order, the very
+    arrays the loaded agent would give. Nothing is unpickled and no torch is loaded.
+    ValueError of one line naming the file when it is not such a model."""
+    state = checkpoint.load(path, tensors="numpy")
+    try:
+        agent = state["agent"]
+        arch_id, net = agent["architecture_id"], agent["net"]
+        arrays = {k: np.asarray(v, dtype=np.float32).copy() for name in SHARED_NETWORKS
+                  for k, v in net.items() if k.startswith(f"{name}.")}
+    except (KeyError, TypeError, AttributeError, ValueError) as e:
+        raise ValueError(f"{str(path)!r}: not a model (no agent networks: "
+                         f"{type(e).__name__}: {e})") from None
+    if not isinstance(arch_id, str) or not arrays \
+            or not all(np.isfinite(a).all() for a in arrays.values()):
+        raise ValueError(f"{str(path)!r}: not a model (no architecture id, no weights or "
+                         "weights not finite)")
+    return Architecture.of(arrays, arch_id), arrays

@@ -7,15 +7,18 @@ JSON document, where an array stands as {"__array__": name} (tensors "__tensor__
 scalars "__scalar__"), a tuple as {"__tuple__": [...]} and a dict with int keys as
 {"__items__": [[key, value], ...]}; :func:`load` gives back the same types and values, so
 a resumed run goes on bit for bit. Nothing is pickled, so loading runs no code.
+
+torch is imported only where a tensor is met: ``load(path, tensors="numpy")`` gives the
+tensors as numpy arrays and loads no torch (the fed_server reads a model's weights so).
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Mapping
 
 import numpy as np
-import torch
 
 from sim_warehouse import state_file
 
@@ -31,16 +34,19 @@ def save(path: str | os.PathLike, state: Mapping) -> None:
     state_file.save(path, {"format": FORMAT, "version": VERSION, "state": doc}, arrays)
 
 
-def load(path: str | os.PathLike) -> dict:
+def load(path: str | os.PathLike, *, tensors: str = "torch") -> dict:
     """The state of a :func:`save` file; ValueError of one line, starting with the quoted
-    path, when it is missing, empty, damaged or not a checkpoint of this format."""
+    path, when it is missing, empty, damaged or not a checkpoint of this format.
+    tensors: "torch" gives back torch tensors, "numpy" numpy arrays (no torch loaded)."""
+    if tensors not in ("torch", "numpy"):
+        raise ValueError(f"tensors: {tensors!r}: expected 'torch' or 'numpy'")
     meta, arrays = state_file.load(path)
     where = repr(str(path))
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
         raise ValueError(f"{where}: not a fed_wms checkpoint (format {meta.get('format')!r} "
                          f"version {meta.get('version')!r})")
     try:
-        state = _decode(meta["state"], arrays)
+        state = _decode(meta["state"], arrays, tensors == "torch")
     except (KeyError, TypeError, ValueError, IndexError) as e:
         raise ValueError(f"{where}: damaged checkpoint ({type(e).__name__}: {e})") from None
     if not isinstance(state, dict):
@@ -54,7 +60,8 @@ def _encode(x, where: str, arrays: dict[str, np.ndarray]):
         arrays[name] = a
         return {tag: name}
 
-    if isinstance(x, torch.Tensor):
+    torch = sys.modules.get("torch")   # not loaded: the state holds no tensor
+    if torch is not None and isinstance(x, torch.Tensor):
         return keep("__tensor__", x.detach().cpu().numpy())
     if isinstance(x, np.ndarray):
         return keep("__array__", x)
@@ -74,20 +81,24 @@ def _encode(x, where: str, arrays: dict[str, np.ndarray]):
     raise TypeError(f"checkpoint: {where or '/'}: cannot store a {type(x).__name__}")
 
 
-def _decode(x, arrays: Mapping[str, np.ndarray]):
+def _decode(x, arrays: Mapping[str, np.ndarray], as_tensors: bool):
     if isinstance(x, list):
-        return [_decode(v, arrays) for v in x]
+        return [_decode(v, arrays, as_tensors) for v in x]
     if not isinstance(x, dict):
         return x
     if len(x) == 1 and next(iter(x)) in _TAGS:
         ((tag, value),) = x.items()
         if tag == "__tensor__":
+            if not as_tensors:
+                return np.array(arrays[value])
+            import torch
+
             return torch.from_numpy(np.array(arrays[value]))
         if tag == "__array__":
             return arrays[value]
         if tag == "__scalar__":
             return arrays[value][()]
         if tag == "__tuple__":
-            return tuple(_decode(v, arrays) for v in value)
-        return {k: _decode(v, arrays) for k, v in value}   # __items__
-    return {k: _decode(v, arrays) for k, v in x.items()}
+            return tuple(_decode(v, arrays, as_tensors) for v in value)
+        return {k: _decode(v, arrays, as_tensors) for k, v in value}   # __items__
+    return {k: _decode(v, arrays, as_tensors) for k, v in x.items()}

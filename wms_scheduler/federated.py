@@ -49,12 +49,13 @@ def initial_weights(template: PPO, init_seed: int) -> dict[str, np.ndarray]:
 
 INITIAL_MODEL_PARAMS = {"n_robots": 10, "observation": "paper", "network": "mlp",
                         "init_seed": 0, "initial_model": ""}
-"""the fed_server node's parameters of the initial model, with their defaults
-(initial_model "": a fresh agent seeded with init_seed)"""
+"""the parameters of the federation's initial model, with their defaults (initial_model "":
+a fresh agent seeded with init_seed); the launcher writes it for the fed_server node, which
+builds no agent (wms_tools.launch.graph.write_version_0)"""
 
 
 def server_initial_model(params: Mapping) -> tuple[Architecture, dict[str, np.ndarray]]:
-    """The fed_server node's version 0 from its flat parameters (INITIAL_MODEL_PARAMS):
+    """The federation's version 0 from flat parameters (INITIAL_MODEL_PARAMS):
     the architecture of the agent a WMS of ``n_robots`` robots builds for ``observation``
     and ``network`` (the other PPOConfig fields at their defaults), and its
     :func:`initial_weights`, or with ``initial_model`` set the policy and value weights of

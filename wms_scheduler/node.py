@@ -11,6 +11,10 @@ parameter, publishes `assignments` (AssignmentArray) for the same slot and `queu
 the PPOConfig of a new agent; `policy_seed` seeds it; `initial_model` (a checkpoint) gives
 it a trained model's weights and observation statistics to learn on from (with
 `fed.enabled` the fed_server's `initial_model` must be the same file).
+
+A heuristic WMS loads no torch and none of the agent's modules (policy_factory imports them
+for policy:=ppo only): about 70 MB and well under a second to start (`./wms bench`'s
+ros section measures every node kind's RSS).
 """
 
 from __future__ import annotations
@@ -28,7 +32,6 @@ from ros_adapters.node_main import run_node
 from ros_adapters.once_logger import OnceLogger
 from ros_adapters.params import declare, validate_on_set, warehouse_config
 from sim_warehouse.config import ConfigError
-from wms_scheduler.federated import start_learner_from
 from wms_scheduler.node_federation import FED_DEFAULTS, FedLink
 from wms_scheduler.policy_factory import (
     POLICY_PARAMS,
@@ -38,7 +41,6 @@ from wms_scheduler.policy_factory import (
 )
 from wms_scheduler.reward import RewardConfig
 from wms_scheduler.scheduler import Scheduler
-from wms_scheduler.trainer import save_checkpoint
 
 NODE_DEFAULTS = {**POLICY_PARAMS, "reward.kind": "paper", "reward.k1": 1.0, "reward.k2": 1.0,
                  "checkpoint_every": 1, "wait_for_recorder": False, "startup_timeout_s": 60.0,
@@ -60,8 +62,11 @@ class WmsScheduler(Node):
         if wms.resumed:
             self.get_logger().info(f"resuming from {p['checkpoint']} after "
                                    f"{self.saved_updates} updates")
-        if start_learner_from(p["initial_model"], self.learner, wms.resumed):
-            self.get_logger().info(f"starting from the model {p['initial_model']}")
+        if p["initial_model"]:
+            from wms_scheduler.federated import start_learner_from  # torch: a learner's
+
+            if start_learner_from(p["initial_model"], self.learner, wms.resumed):
+                self.get_logger().info(f"starting from the model {p['initial_model']}")
         self.fed = (FedLink(self, self.learner.agent, self.cfg.warehouse_id, p)
                     if p["fed.enabled"] else None)
         on_reward = self.learner.reward if self.learner else None
@@ -123,6 +128,8 @@ class WmsScheduler(Node):
                                f"entropy {u['entropy']:.3f}")
         if self.fed is not None:
             self.fed.after_update()   # the round's barrier: may load the global model
+        from wms_scheduler.trainer import save_checkpoint  # loaded with the learner
+
         path = self.opts["checkpoint"]
         if path and agent.updates - self.saved_updates >= self.opts["checkpoint_every"]:
             save_checkpoint(Path(path), {**self.learner.state_dict(), "config": self.cfg})

@@ -6,15 +6,14 @@ agent that acts from `checkpoint` (mode act), learns online (mode learn, a new a
 file exists. At run time (runtime_policy): a switch to another heuristic while a heuristic
 runs, or to another checkpoint while PPO acts. A bad value is a ConfigError of one line
 naming it: the node exits 2 with it at start-up and refuses the change with it at run time.
+A heuristic loads no torch (nor the agent's modules): they are imported for policy:=ppo.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
-
-import torch
+from typing import TYPE_CHECKING, NamedTuple
 
 from sim_warehouse.config import ConfigError, WarehouseConfig
 from sim_warehouse.kinds import N_ACTIONS
@@ -22,8 +21,10 @@ from sim_warehouse.kinds import N_ACTIONS
 from .observation import observation_size
 from .policies import HEURISTICS, REFERENCES, Policy
 from .policy_spec import load_agent_for, resolve
-from .ppo import PPO, PPOConfig
-from .trainer import OnlineLearner
+from .ppo_config import PPOConfig
+
+if TYPE_CHECKING:
+    from .trainer import OnlineLearner
 
 MODES = ("act", "learn")
 #: the PPOConfig fields a node sets as `ppo.<field>` (hidden is Table I's; the seed is policy_seed)
@@ -93,6 +94,11 @@ def make_wms_policy(p: dict, cfg: WarehouseConfig, *, federated: bool = False,
         raise ConfigError(f"mode: {p['mode']!r}: expected one of {', '.join(MODES)}")
     if not isinstance(p["torch_threads"], int) or p["torch_threads"] < 1:
         raise ConfigError(f"torch_threads: {p['torch_threads']!r}: must be an integer >= 1")
+    import torch  # and the agent's modules: only for policy:=ppo
+
+    from .ppo import PPO
+    from .trainer import OnlineLearner
+
     torch.set_num_threads(p["torch_threads"])
     if federated and p["mode"] != "learn":
         raise ConfigError("fed.enabled: true needs mode:=learn (a federated WMS trains)")

@@ -15,23 +15,25 @@ reproduction) is one of
 A checkpoint must fit the fleet it schedules (the mlp network has one observation entry
 and one action per robot; per_robot fits any fleet of its features): :func:`check_fits`
 is the one check, with the one error text, of every loader (this resolver, the node's act
-and resume, fed_server's and the WMS's initial model). Pure: no rclpy.
+and resume, fed_server's and the WMS's initial model). Pure: no rclpy. A heuristic or a reference
+loads no torch: the checkpoint loaders are imported where a checkpoint is named.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 from sim_warehouse.config import ConfigError, WarehouseConfig
 
 from .acting import DEFAULT_ACTING, check_acting
 from .observation import observation_size
 from .policies import HEURISTICS, REFERENCES, Policy, make_policy
-from .ppo import PPO
 from .rollout import reference_policy
-from .trainer import agent_policy, checkpoint_path, load_agent
+
+if TYPE_CHECKING:
+    from .ppo import PPO
 
 
 class PolicySource(NamedTuple):
@@ -64,6 +66,8 @@ def resolve(spec: str | Path, configs: Sequence[WarehouseConfig], *, seed: int =
     if isinstance(spec, str) and spec in REFERENCES:
         refs: list[Policy] = [reference_policy(spec, c, seed + i) for i, c in enumerate(configs)]
         return refs, [PolicySource("reference", spec, None)] * len(configs)
+    from .trainer import agent_policy, checkpoint_path, load_agent  # torch: a checkpoint
+
     path = Path(spec)
     if path.is_dir():
         files = [checkpoint_path(path, c) for c in configs]
@@ -128,6 +132,8 @@ def load_agent_for(path: str | Path, cfg: WarehouseConfig) -> tuple[PPO, str]:
     """The agent of a checkpoint and its observation name, checked to fit cfg's fleet
     (:func:`check_fits`); ValueError of one line if the file is missing, damaged or does
     not fit."""
+    from .trainer import load_agent  # torch: only for a checkpoint
+
     agent, state = load_agent(path)
     check_fits(path, agent, state, cfg.name, cfg.n_robots)
     return agent, state.get("observation", "paper")

@@ -36,25 +36,10 @@ from sim_warehouse.config import WarehouseConfig
 from sim_warehouse.kinds import RETRIEVAL, STORAGE
 from sim_warehouse.queues import TaskQueues
 from sim_warehouse.view import RobotArrays, action_mask, build_view
-from sim_warehouse.world import Assignment, Report, Tasks
+from sim_warehouse.world import Assignment, QueueStats, Report, Tasks
 
 from .policies import Policy
 from .reward import RewardConfig, reward
-
-
-class QueueStats(NamedTuple):
-    """One QueueState message."""
-
-    slot: int
-    queue_storage: int
-    queue_retrieval: int
-    dispatched_storage: int
-    dispatched_retrieval: int
-    completed: int
-    free_robots: int
-    reward: float
-    episode: int
-    mean_queue: float
 
 
 class Decision(NamedTuple):

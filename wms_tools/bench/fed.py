@@ -75,7 +75,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from wms_tools.launch import workspace
+from wms_tools.launch import graph, workspace
 
 NETWORKS = ((3, 3), (30, 30))
 """(warehouses, M-bar): the paper's network with every warehouse selected (the server's
@@ -250,7 +250,7 @@ def _agents(warehouses: list[int]) -> dict:
     from wms_scheduler.ppo import PPO, PPOConfig
 
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as the WMS nodes and the server build theirs
+    torch.set_num_threads(1)  # as the WMS nodes and the launcher (version 0) build theirs
     try:
         distinct = [PPO(observation_size(OBSERVATION, N_ROBOTS), [N_ACTIONS] * N_ROBOTS,
                         PPOConfig(seed=seed)) for seed in range(1, AGENT_SEEDS + 1)]
@@ -260,10 +260,13 @@ def _agents(warehouses: list[int]) -> dict:
 
 
 def server_command(warehouses: list[int], m_bar: int, keys_dir: Path) -> list[str]:
+    """The fed_server, its version 0 a fresh agent of the clients' architecture, written
+    beside keys_dir as named arrays (the server builds no agent)."""
     ids = ",".join(str(m) for m in warehouses)
+    initial = graph.write_version_0({"n_robots": N_ROBOTS, "observation": OBSERVATION,
+                                     "init_seed": INIT_SEED}, keys_dir.parent / "v0.npz")
     params = {"warehouses": f"[{ids}]", "fed.m_bar": m_bar, "keys_dir": keys_dir,
-              "fed.deadline_s": DEADLINE_S, "n_robots": N_ROBOTS, "observation": OBSERVATION,
-              "init_seed": INIT_SEED}
+              "fed.deadline_s": DEADLINE_S, "initial_model": initial}
     cmd = [str(workspace.ROOT / "wms"), "run", "fed_wms", "fed_server", "--ros-args"]
     for k, v in params.items():
         cmd += ["-p", f"{k}:={v}"]
@@ -342,7 +345,7 @@ def bench_network(n_warehouses: int, m_bar: int, rounds: int, domain_id: int, se
     try:
         server_key, keys = _make_keys(tmp / "keys", warehouses)
         start = time.perf_counter()
-        # the server first: its start-up (torch import) overlaps building the clients
+        # the server first: its start-up overlaps building the clients
         with open(server_log, "wb") as out:
             proc = subprocess.Popen(server_command(warehouses, m_bar, tmp / "keys"), env=env,
                                     stdout=out, stderr=subprocess.STDOUT, cwd=workspace.ROOT)

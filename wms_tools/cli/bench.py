@@ -16,6 +16,11 @@ ros     Lockstep over ROS: one sim_warehouse and one wms_scheduler (paper wareho
         timestamps of the sim's log lines "starting at slot 0" (logged once the WMS is
         subscribed) and "done after N slots", so process start-up, discovery and
         shutdown are not in it; the total wall time of the graph is given beside it.
+        Memory and start-up of every node kind ("node_kinds", "nodes"): peak RSS
+        (VmHWM sampled every 0.1 s) and the time to each node's first log line, of the
+        sim and the heuristic WMS in that run, of a learning WMS and the fed_server in a
+        short --mode fl run of warehouse 1, beside the limits (heuristic WMS 100 MB and
+        1 s, fed_server 150 MB, learning WMS 400 MB). See wms_tools/bench/nodes.py.
 peers   One warehouse (config/paper_heavy.yaml warehouse 1, rho ~ 0.875) as an M/G/K
         queue simulated by our engine, SimPy and Ciw, for the same number of tasks; see
         wms_tools/bench/peers.py for how each models it and how the queue is measured.
@@ -269,7 +274,11 @@ def default_domain_id() -> int:
 
 
 def lockstep_speed_over_ros(quick: bool, domain_id: int, slots: int | None = None) -> dict:
-    """The ros section: lockstep slots/s of one sim_warehouse and one wms_scheduler process."""
+    """The ros section: lockstep slots/s of one sim_warehouse and one wms_scheduler process,
+    and every node kind's peak RSS and start-up (wms_tools.bench.nodes): the heuristic
+    WMS and the sim from that run, the learning WMS and the fed_server from a short
+    federated run of one warehouse."""
+    from wms_tools.bench import nodes as node_bench
     from wms_tools.launch import graph
 
     slots = slots or sizes(quick).ros_slots
@@ -280,15 +289,19 @@ def lockstep_speed_over_ros(quick: bool, domain_id: int, slots: int | None = Non
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     logs = Path(tempfile.mkdtemp(prefix="wms-bench-ros-"))
     try:
-        sup = graph.Supervisor(nodes, logs, env=env, grace_s=0.2)
-        start = time.perf_counter()
-        rc = sup.run()
-        total = time.perf_counter() - start
-        sim_log = (logs / f"{graph.label(nodes[0])}.log").read_text(errors="replace")
+        rc, figures, total = node_bench.run_measured(nodes, logs / "heuristic", env)
+        sim_log = (logs / "heuristic" / f"{graph.label(nodes[0])}.log").read_text(
+            errors="replace")
         if rc != 0:
-            tails = {p.name: p.read_text(errors="replace")[-2000:] for p in logs.glob("*.log")}
-            raise RuntimeError(f"ROS graph ended with exit {rc}; logs: {json.dumps(tails)}")
+            raise RuntimeError(f"ROS graph ended with exit {rc}; logs: {_tails(logs)}")
         t = parse_sim_log(sim_log)
+        learn_slots = 2 * 256 + 1 if quick else 4 * 256 + 1   # 2 or 4 updates and rounds
+        learning = node_bench.learning_graph(learn_slots, logs / "run")
+        rc, learn_figures, _ = node_bench.run_measured(learning, logs / "learn", env)
+        if rc != 0:
+            raise RuntimeError(f"federated ROS graph ended with exit {rc}; logs: "
+                               f"{_tails(logs)}")
+        figures |= {f"learn/{k}": v for k, v in learn_figures.items()}
     finally:
         shutil.rmtree(logs, ignore_errors=True)
     run_s = t["done_t"] - t["start_t"]
@@ -298,7 +311,8 @@ def lockstep_speed_over_ros(quick: bool, domain_id: int, slots: int | None = Non
                    "lockstep": True, "ros_domain_id": domain_id,
                    "rmw": env.get("RMW_IMPLEMENTATION"),
                    "timing": "between the ROS log timestamps of the sim's 'starting at slot 0' "
-                             "and 'done after N slots' lines (start-up and shutdown excluded)"},
+                             "and 'done after N slots' lines (start-up and shutdown excluded)",
+                   "learn_slots": learn_slots},
         "slots": t["slots_done"],
         "run_s": run_s,
         "slots_per_s": t["slots_done"] / run_s,
@@ -307,7 +321,15 @@ def lockstep_speed_over_ros(quick: bool, domain_id: int, slots: int | None = Non
         "missed": t["missed"],
         "total_wall_s": total,
         "startup_and_shutdown_s": total - run_s,
+        "node_kinds": node_bench.by_kind(figures),
+        "nodes": figures,
+        "nodes_notes": node_bench.NOTES,
     }
+
+
+def _tails(logs: Path) -> str:
+    return json.dumps({p.name: p.read_text(errors="replace")[-2000:]
+                       for p in logs.rglob("*.log")})
 
 
 # Peers -------------------------------------------------------------------------------

@@ -67,6 +67,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=20,
                    help="--mode fl: evaluation episodes per policy and warehouse")
     p.add_argument("--out", type=Path, help="run directory (default runs/<UTC time>)")
+    p.add_argument("--foxglove", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="watch it live in Foxglove: ws://127.0.0.1:PORT (default 8765)")
     start = p.add_mutually_exclusive_group()
     start.add_argument("--initial-model", type=Path, metavar="FILE",
                        help="--mode fl: the trained model (a checkpoint) to federate on from "
@@ -183,7 +185,7 @@ def _run(args: argparse.Namespace) -> int:
         return federated_demo(args, configs, out, console)
     recording = out / "recording.mcap"
     nodes = graph.graph_from_preset(args.preset, slots=args.slots, policy=args.policy,
-                                    record=recording)
+                                    record=recording, foxglove_port=args.foxglove)
     console.print(f"wms demo: {len(configs)} warehouses x (sim_warehouse + wms_scheduler) + "
                   f"recorder, policy {args.policy}, {args.slots} slots; files in {out}")
     code = _run_graph(nodes, out)
@@ -353,7 +355,8 @@ def federated_demo(args, configs, out: Path, console: Console) -> int:
     learn = graph.LearnOptions(out, seed=0, rollout_steps=ROLLOUT, keys_dir=keys,
                                initial_model=model_file)
     nodes = graph.graph_from_preset(args.preset, slots=args.slots, record=recording,
-                                    mode="fl", learn=learn)   # refuses a model that misfits
+                                    mode="fl", learn=learn,   # refuses a model that misfits
+                                    foxglove_port=args.foxglove)
     updates = args.slots // ROLLOUT
     console.print(f"wms demo: {len(configs)} warehouses x (sim_warehouse + learning "
                   f"wms_scheduler) + fed_server + recorder, {args.slots} slots = {updates} "

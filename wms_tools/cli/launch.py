@@ -30,6 +30,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", choices=HEURISTICS, help="WMS policy (default: the preset's)")
     p.add_argument("--out", type=Path, help="run directory (default runs/<UTC time>)")
     p.add_argument("--no-record", action="store_true", help="no recorder")
+    p.add_argument("--foxglove", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="serve the live topics to Foxglove on ws://127.0.0.1:PORT (default "
+                        "8765; docs/foxglove/fed_wms.json is a layout)")
     p.add_argument("--realtime", action="store_true",
                    help="a slot every slot_s / speedup wall seconds instead of lockstep")
     p.add_argument("--speedup", type=float, default=1.0, help="realtime speed-up factor")
@@ -49,6 +52,8 @@ def parser() -> argparse.ArgumentParser:
 def build(args) -> tuple[list[graph.NodeSpec], Path]:
     if graph.is_graph_file(Path(args.graph)):
         nodes = graph.load_graph_file(Path(args.graph))
+        if args.foxglove is not None:
+            nodes.insert(0, graph.foxglove_node(args.foxglove))
         out = args.out or new_run_dir()
         out.mkdir(parents=True, exist_ok=True)
         return nodes, out
@@ -75,7 +80,8 @@ def build(args) -> tuple[list[graph.NodeSpec], Path]:
                                    args.m_bar, keys)
     nodes = graph.graph_from_preset(args.graph, slots=args.slots, policy=args.policy,
                                     record=record, lockstep=not args.realtime,
-                                    speedup=args.speedup, mode=args.mode, learn=learn)
+                                    speedup=args.speedup, mode=args.mode, learn=learn,
+                                    foxglove_port=args.foxglove)
     if args.mode == "fl" and args.keys is None:
         print(f"wms launch: new keys for this run in {out / 'keys'}", file=sys.stderr)
     return nodes, out

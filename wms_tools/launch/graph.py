@@ -22,10 +22,13 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
+from fed_server.weights import Architecture, save_named_arrays
 from sim_warehouse.config import (
     ConfigError,
     WarehouseConfig,
@@ -89,10 +92,12 @@ class LearnOptions:
 def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
                       record: Path | None = None, lockstep: bool = True,
                       speedup: float = 1.0, mode: str = "heuristic",
-                      learn: LearnOptions | None = None) -> list[NodeSpec]:
+                      learn: LearnOptions | None = None,
+                      foxglove_port: int | None = None) -> list[NodeSpec]:
     """Sim + WMS per warehouse of the preset, a recorder writing to `record`, and in
     --mode fl the fed_server. dl/fl: the WMS nodes learn PPO online (policy:=ppo
-    mode:=learn), checkpointing into learn.out."""
+    mode:=learn), checkpointing into learn.out. foxglove_port: a foxglove_bridge serving
+    the live topics there (on localhost)."""
     if mode not in MODES:
         raise ConfigError(f"mode: {mode!r}: expected one of {', '.join(MODES)}")
     path = preset_path(preset)
@@ -128,7 +133,16 @@ def graph_from_preset(preset: str, *, slots: int, policy: str | None = None,
         nodes.append(fed_server_node(params, learn))
     if record is not None:
         nodes.insert(0, NodeSpec("recorder", "recorder", "/", None, {"output": str(record)}))
+    if foxglove_port is not None:
+        nodes.insert(0, foxglove_node(foxglove_port))
     return nodes
+
+
+def foxglove_node(port: int) -> NodeSpec:
+    """The foxglove_bridge node on localhost:port (wms_tools.recording.foxglove_bridge)."""
+    if not 0 <= port < 65536:
+        raise ConfigError(f"--foxglove: {port}: a port is 0..65535")
+    return NodeSpec("foxglove_bridge", "foxglove_bridge", "/", None, {"port": port})
 
 
 def model_params(path: Path) -> dict:
@@ -161,17 +175,53 @@ def fed_server_node(params: dict[int, dict], learn: LearnOptions) -> NodeSpec:
         if len(values) != 1:
             raise ConfigError(f"--mode fl: {what} {sorted(map(str, values))} differ")
     network = networks.pop()   # None: the WMSs' default, which is the server's
+    agent = {"n_robots": next(iter(fleets.values())), "observation": observations.pop(),
+             "init_seed": learn.seed, **({"network": network} if network else {})}
+    if learn.initial_model:   # the server reads the model itself: check that it fits here
+        initial = str(learn.initial_model)
+        server_version_0({**agent, "initial_model": initial})
+    else:
+        initial = str(write_version_0(agent, learn.out / VERSION_0_FILE))
     node = NodeSpec("fed_server", "fed_server", "/", None, {
-        "warehouses": list(params), "n_robots": next(iter(fleets.values())),
-        "observation": observations.pop(), "init_seed": learn.seed,
-        "fed.seed": learn.seed, "fed.local_epochs": learn.local_epochs,
-        "fed.m_bar": learn.m_bar or len(params),
+        "warehouses": list(params), "fed.seed": learn.seed,
+        "fed.local_epochs": learn.local_epochs, "fed.m_bar": learn.m_bar or len(params),
         "checkpoint": str(learn.out / "fed_server.pt"),
-        "keys_dir": str(learn.keys_dir or ""),
-        **({"initial_model": str(learn.initial_model)} if learn.initial_model else {}),
-        **({"network": network} if network else {})})
+        "keys_dir": str(learn.keys_dir or ""), "initial_model": initial})
     check_fed_server_params(node.parameters)
     return node
+
+
+VERSION_0_FILE = "fed_server_v0.npz"
+"""where a --mode fl graph from scratch writes the fed_server's version 0 (in learn.out)"""
+
+
+def server_version_0(agent: Mapping) -> tuple[Architecture, dict[str, np.ndarray]]:
+    """The federation's version 0 for WMS agents of these parameters
+    (wms_scheduler.federated.server_initial_model: n_robots, observation, network, and
+    init_seed or initial_model, whose fit it checks); ConfigError naming a bad value.
+    Built on one torch thread, as the WMS nodes (torch_threads 1) and the in-process runs
+    build theirs: orthogonal init (a QR) differs in the last bits between thread counts."""
+    import torch  # only when learning
+
+    from wms_scheduler.federated import server_initial_model
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return server_initial_model(agent)
+    except ConfigError as e:
+        raise ConfigError(f"fed_server: {e}") from None
+    finally:
+        torch.set_num_threads(threads)
+
+
+def write_version_0(agent: Mapping, path: Path) -> Path:
+    """:func:`server_version_0` written to ``path`` as the named arrays the fed_server
+    reads as its ``initial_model`` (it builds no agent: fed_server/node.py)."""
+    architecture, arrays = server_version_0(agent)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_named_arrays(path, architecture.id, arrays)
+    return path
 
 
 # A node that refuses its parameters exits 2 with the reason in its log, and the launch

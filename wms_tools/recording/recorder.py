@@ -87,21 +87,78 @@ def to_profile(q: bag.Qos) -> QoSProfile:
     return profile
 
 
-class Recorder(Node):
-    def __init__(self, output: str = "", topics: list[str] | None = None, expect_topics: int = 0):
-        super().__init__("recorder")
-        self.declare_parameter("output", output or default_output())
+class TopicTap(Node):
+    """Every topic of the graph (or `topics`), subscribed raw as soon as it has a
+    publisher, with rosbag2's request QoS: what the recorder and the Foxglove bridge share.
+    A subclass registers each topic (`add_topic`: False skips it) and takes its messages
+    (`on_message`)."""
+
+    VERB = "recording"   # in the log lines: `<node>.ready: <verb> N topics`, `not <verb> X`
+
+    def __init__(self, name: str, topics: list[str] | None = None, expect_topics: int = 0):
+        super().__init__(name)
         self.declare_parameter("topics", topics or Parameter.Type.STRING_ARRAY)
         self.declare_parameter("discovery_period_s", 0.5)
         self.declare_parameter("expect_topics", expect_topics)
-        self.declare_parameter("chunk_size", bag.BagWriter.chunk_size)
-        self.declare_parameter("flush_period_s", 1.0)
         try:
             names = self.get_parameter("topics").value
         except ParameterUninitializedException:  # an empty list has no type: it stays unset
             names = []
         self.only = {n if n.startswith("/") else "/" + n for n in names}
         self.expect = self.get_parameter("expect_topics").value or len(self.only)
+        self.tapped: set[str] = set()
+        self.skipped: set[str] = set()
+        self.ready = False
+        self.create_timer(self.get_parameter("discovery_period_s").value, self.discover)
+
+    def add_topic(self, name: str, type_name: str, offers: list[bag.Qos], type_hash: str) -> bool:
+        raise NotImplementedError
+
+    def on_message(self, topic: str, data: bytes, info: dict) -> None:
+        raise NotImplementedError
+
+    def discover(self) -> None:
+        for name, types in self.get_topic_names_and_types():
+            if name in self.tapped or name in self.skipped:
+                continue
+            if (name not in self.only) if self.only else is_internal(name):
+                continue
+            infos = self.get_publishers_info_by_topic(name)
+            if infos:  # the QoS to ask for depends on the publishers: wait for one
+                self.subscribe(name, types, infos)
+        if not self.ready and len(self.tapped) >= self.expect:
+            self.ready = True
+            n, names = len(self.tapped), "".join(f" {t}" for t in sorted(self.tapped))
+            self.get_logger().info(f"{self.get_name()}.ready: {self.VERB} {n} topics:{names}")
+
+    def subscribe(self, name: str, types: list[str], infos) -> None:
+        try:
+            if len(types) != 1:
+                raise LookupError(f"has {len(types)} types ({', '.join(types)})")
+            msg_class = bag.message_class(types[0])
+        except LookupError as err:
+            self.skipped.add(name)
+            self.get_logger().warning(f"not {self.VERB} {name}: {err}")
+            return
+        offers = [offered(i.qos_profile) for i in infos]
+        hashes = [str(i.topic_type_hash) for i in infos if i.topic_type_hash.version > 0]
+        if not self.add_topic(name, types[0], offers, hashes[0] if hashes else ""):
+            self.skipped.add(name)
+            return
+        self.tapped.add(name)
+        request = bag.request_qos(offers)
+        self.create_subscription(msg_class, name, partial(self.on_message, name),
+                                 to_profile(request), raw=True)  # fmt: skip
+        self.get_logger().info(f"subscribed to {name} ({types[0]}, {request.reliability}, "
+                               f"{request.durability})")  # fmt: skip
+
+
+class Recorder(TopicTap):
+    def __init__(self, output: str = "", topics: list[str] | None = None, expect_topics: int = 0):
+        super().__init__("recorder", topics, expect_topics)
+        self.declare_parameter("output", output or default_output())
+        self.declare_parameter("chunk_size", bag.BagWriter.chunk_size)
+        self.declare_parameter("flush_period_s", 1.0)
         chunk_size = self.get_parameter("chunk_size").value
         flush_s = self.get_parameter("flush_period_s").value
         if chunk_size < 1 or flush_s < 0:
@@ -112,42 +169,11 @@ class Recorder(Node):
         self.bag = bag.BagWriter(path, chunk_size=chunk_size)  # FileExistsError if it exists
         if flush_s > 0:
             self.create_timer(flush_s, self.bag.flush)
-        self.skipped: set[str] = set()
-        self.ready = False
-        self.create_timer(self.get_parameter("discovery_period_s").value, self.discover)
         self.get_logger().info(f"recording to {path}")
 
-    def discover(self) -> None:
-        for name, types in self.get_topic_names_and_types():
-            if name in self.bag.topics or name in self.skipped:
-                continue
-            if (name not in self.only) if self.only else is_internal(name):
-                continue
-            infos = self.get_publishers_info_by_topic(name)
-            if infos:  # the QoS to ask for depends on the publishers: wait for one
-                self.subscribe(name, types, infos)
-        if not self.ready and len(self.bag.topics) >= self.expect:
-            self.ready = True
-            n, names = len(self.bag.topics), "".join(f" {t}" for t in sorted(self.bag.topics))
-            self.get_logger().info(f"recorder.ready: recording {n} topics:{names}")
-
-    def subscribe(self, name: str, types: list[str], infos) -> None:
-        try:
-            if len(types) != 1:
-                raise LookupError(f"has {len(types)} types ({', '.join(types)})")
-            msg_class = bag.message_class(types[0])
-        except LookupError as err:
-            self.skipped.add(name)
-            self.get_logger().warning(f"not recording {name}: {err}")
-            return
-        offers = [offered(i.qos_profile) for i in infos]
-        hashes = [str(i.topic_type_hash) for i in infos if i.topic_type_hash.version > 0]
-        self.bag.add_topic(name, types[0], offers, hashes[0] if hashes else "")
-        request = bag.request_qos(offers)
-        self.create_subscription(msg_class, name, partial(self.on_message, name),
-                                 to_profile(request), raw=True)  # fmt: skip
-        self.get_logger().info(f"subscribed to {name} ({types[0]}, {request.reliability}, "
-                               f"{request.durability})")  # fmt: skip
+    def add_topic(self, name: str, type_name: str, offers: list[bag.Qos], type_hash: str) -> bool:
+        self.bag.add_topic(name, type_name, offers, type_hash)
+        return True
 
     def on_message(self, topic: str, data: bytes, info: dict) -> None:
         # log time = reception (DDS receive timestamp, falling back to now); publish time =
