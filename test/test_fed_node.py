@@ -4,9 +4,12 @@ SIGKILL and resume from the checkpoint, bad parameters."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import subprocess
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -51,22 +54,19 @@ def agent(seed: int) -> PPO:
                PPOConfig(seed=seed))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def version_0(tmp_path_factory):
+@functools.cache
+def version_0() -> str:
     """The server's version 0 as the launcher writes it: a fresh agent of N_ROBOTS robots
-    seeded with INIT_SEED, as named arrays (the server builds no agent)."""
-    global VERSION_0
-    VERSION_0 = str(write_version_0({"n_robots": N_ROBOTS, "observation": OBSERVATION,
-                                     "init_seed": INIT_SEED},
-                                    tmp_path_factory.mktemp("v0") / "v0.npz"))
-
-
-VERSION_0 = ""
+    seeded with INIT_SEED, as named arrays (the server builds no agent). Made once per
+    test process, for this module and those that import server() (test_fed_flood)."""
+    path = Path(tempfile.mkdtemp(prefix="fed_wms_v0_")) / "v0.npz"
+    return str(write_version_0({"n_robots": N_ROBOTS, "observation": OBSERVATION,
+                                "init_seed": INIT_SEED}, path))
 
 
 def server(**params) -> list[str]:
     return node_command("fed_server", namespace="/", params_file=None,
-                        initial_model=VERSION_0, **params)
+                        initial_model=version_0(), **params)
 
 
 def mean_of(*updates: ModelWeights) -> dict[str, np.ndarray]:

@@ -276,8 +276,11 @@ class Graph:
         return self.reports[max(self.reports)]
 
     def run_until(self, slot: int, timeout: float = 60) -> None:
-        assert spin_until(self.executor, lambda: self.reports and max(self.reports) >= slot,
-                          timeout), self.log("sim")[-3000:]
+        """Until the probe has seen the report of `slot` and a decision: a heuristic WMS
+        starts in under a second, so the first slots may pass before the probe's reader of
+        the decisions has matched (the reports' did)."""
+        assert spin_until(self.executor, lambda: self.reports and self.decisions
+                          and max(self.reports) >= slot, timeout), self.log("sim")[-3000:]
 
     def publisher(self, msg_type, topic: str):
         """A second publisher on a lockstep topic; publish(msg) marks msg as the probe's."""

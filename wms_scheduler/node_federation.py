@@ -27,6 +27,7 @@ round taken, refusals by code), published after every message of /fed/round or
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
 from pathlib import Path
@@ -87,11 +88,12 @@ class FedLink:
         self.reraise = node.create_guard_condition(self.raise_failure)
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(fed)
-        # No change to the interpreter's switch interval (this thread once lowered it to
-        # 0.5 ms for the whole process): at the default 5 ms this thread may wait that long
-        # for the GIL per message, and the readers' depth (qos.ROUND_READER, 1024
-        # announcements; LATCHED_READER, 64 globals) holds what arrives meanwhile, even
-        # under test_fed_untrusted's 50 Hz flood with two CPU hogs beside the graph.
+        # the report callback runs Python without pause in lockstep: at the default 5 ms
+        # switch interval each of this thread's waits for the GIL could take that long, and
+        # under a 50 Hz flood it fell seconds behind (and its readers overflowed). Without
+        # this the flood test passed twice beside two CPU hogs, then missed its pace bar
+        # (2.03x the clean rounds) on a fresh clone beside a training run: kept for now.
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
         self.thread = threading.Thread(target=self.spin, name="federation", daemon=True)
         self.thread.start()
 
