@@ -126,22 +126,18 @@ def test_a_wms_waiting_at_the_barrier_exits_0_at_once_on_a_stop_signal(tmp_path,
     0."""
     import subprocess
 
-    from wms_msgs.msg import WarehouseReport
-
     env = graph_env()
     wms = start(node_command("wms_scheduler", policy="ppo", mode="learn", fed__enabled=True,
                              **PPO_PARAMS), env, tmp_path / "wms.log")
     sim = start(node_command("sim_warehouse", max_slots=10, lockstep_timeout_s=60.0), env,
                 tmp_path / "sim.log")
     try:
-        with probe_node(env) as (node, executor):
-            reports = []
-            node.create_subscription(WarehouseReport, "/warehouse_1/report", reports.append,
-                                     qos.SLOT_TOPICS)
-            assert spin_until(executor, lambda: reports, 120), \
-                (tmp_path / "sim.log").read_text()[-2000:]
-        time.sleep(2.0)   # the WMS has the report and waits at the barrier
-        assert wms.poll() is None, (tmp_path / "wms.log").read_text()[-2000:]
+        log = tmp_path / "wms.log"
+        end = time.monotonic() + 120   # start-up on a busy machine: torch, the agent
+        while "waiting for the global model" not in log.read_text():
+            assert time.monotonic() < end and wms.poll() is None, log.read_text()[-2000:]
+            time.sleep(0.1)
+        time.sleep(0.5)   # inside the barrier's wait
         wms.send_signal(signal)
         try:
             rc = wms.wait(10)

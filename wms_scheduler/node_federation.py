@@ -183,6 +183,7 @@ class FedLink:
 
     def start(self) -> None:
         """Before the first decision: the latest global model (at least version 0)."""
+        self.node.get_logger().info("waiting for the global model to start from")
         if self.wait_for("global model", lambda: self.latest is not None):
             self.load_latest()
             self.node.get_logger().info(f"starts from global model version {self.loaded_version}")
