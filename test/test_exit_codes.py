@@ -147,3 +147,33 @@ def test_a_federated_launch_that_completes_its_slots_exits_0_every_time(tmp_path
         if p.returncode != 0 or "global version 1" not in logs["fed_server.log"]:
             failed[run] = (p.returncode, p.stderr, {k: v[-800:] for k, v in logs.items()})
     assert not failed, failed
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("sig", [2, 15], ids=["SIGINT", "SIGTERM"])
+def test_a_wms_waiting_for_its_readers_exits_0_at_once_on_a_stop_signal(tmp_path, sig):
+    """rclpy's handlers only shut the context down (no KeyboardInterrupt in Python), so a
+    WMS waiting for the recorder it was told to wait for (startup_timeout_s, 60 s) once
+    outlasted Ctrl-C, and a test that stopped it left it running."""
+    import time
+
+    from graph_util import node_command, start, stop
+
+    env = graph_env()
+    wms = start(node_command("wms_scheduler", policy="nearest", wait_for_recorder=True),
+                env, tmp_path / "wms.log")
+    sim = start(node_command("sim_warehouse", max_slots=5), env, tmp_path / "sim.log")
+    log = tmp_path / "wms.log"
+    try:
+        end = time.monotonic() + 60
+        while "waiting for the readers" not in log.read_text():
+            assert time.monotonic() < end and wms.poll() is None, log.read_text()[-2000:]
+            time.sleep(0.1)
+        wms.send_signal(sig)
+        try:
+            rc = wms.wait(10)
+        except subprocess.TimeoutExpired:
+            rc = None
+        assert rc == 0, (rc, log.read_text()[-2000:])
+    finally:
+        stop(sim, wms)

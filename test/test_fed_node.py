@@ -295,6 +295,9 @@ def test_bad_updates_are_refused_counted_and_leave_the_global_alone(tmp_path):
 # (4) a warehouse that stops answering -------------------------------------------------
 @pytest.mark.ros
 def test_deadline_drops_a_straggler_and_its_next_answer_readmits_it(tmp_path):
+    """Round n (the first one the probe sees with a second of its 2 s deadline left: the
+    server starts in under a second, so on a busy machine rounds may close unanswered
+    before the probe has matched) gets warehouse 1's update only; n + 1 both."""
     a1, a2 = agent(11), agent(12)
     env = graph_env()
     with probe_node(env) as (node, executor):
@@ -302,29 +305,33 @@ def test_deadline_drops_a_straggler_and_its_next_answer_readmits_it(tmp_path):
         proc = start(server(warehouses=[1, 2], fed__m_bar=2, fed__deadline_s=2.0), env,
                      tmp_path / "server.log")
         try:
-            ann = fed.round(0)
-            u1 = agent_update(a1, 1, 0, 5, key=None)  # keys_dir empty: unsigned mode
+            fed.until(lambda: any(a.deadline - time.time() > 1.0 for a in fed.rounds),
+                      what="a round with a second left")
+            ann = next(a for a in fed.rounds if a.deadline - time.time() > 1.0)
+            n = ann.round
+            u1 = agent_update(a1, 1, n, 5, key=None)  # keys_dir empty: unsigned mode
             fed.send(u1)
-            g1 = fed.global_version(1)
+            g1 = fed.global_version(n + 1)
             closed_at = time.time()
-            after_round0 = fed.status_where(lambda s: s["round"] == 1, "status after round 0")
-            fed.round(1)
-            v1, v2 = agent_update(a1, 1, 1, 5, None), agent_update(a2, 2, 1, 5, None)
+            after_round_n = fed.status_where(lambda s: s["round"] == n + 1,
+                                             f"status after round {n}")
+            fed.round(n + 1)
+            v1, v2 = agent_update(a1, 1, n + 1, 5, None), agent_update(a2, 2, n + 1, 5, None)
             fed.send(v1, v2)
-            g2 = fed.global_version(2)
-            fed.until(lambda: fed.last["round"] >= 2, what="status after round 1")
+            g2 = fed.global_version(n + 2)
+            fed.until(lambda: fed.last["round"] >= n + 2, what=f"status after round {n + 1}")
         finally:
             stop(proc)
-    assert closed_at >= ann.deadline - 0.1, "round 0 waited for its deadline"
+    assert closed_at >= ann.deadline - 0.1, f"round {n} waited for its deadline"
     assert_weights_equal(g1, u1.arrays())  # the mean of the one update that came
-    assert after_round0["warehouses"]["2"]["dropped"]
-    assert after_round0["warehouses"]["2"]["missed"] == 1
+    assert after_round_n["warehouses"]["2"]["dropped"]
+    assert after_round_n["warehouses"]["2"]["missed"] == n + 1   # every round so far
     assert_weights_equal(g2, mean_of(v1, v2))
     w2 = fed.last["warehouses"]["2"]
     assert w2["readmitted"] == 1 and not w2["dropped"] and w2["accepted"] == 1
     log = (tmp_path / "server.log").read_text()
     assert "unsigned mode" in log
-    assert "round 0: selected [1, 2], accepted [1], stragglers [2]" in log
+    assert f"round {n}: selected [1, 2], accepted [1], stragglers [2]" in log
 
 
 # (5) SIGKILL and restart from the checkpoint -----------------------------------------

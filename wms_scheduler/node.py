@@ -23,7 +23,8 @@ import sys
 import time
 from pathlib import Path
 
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from wms_msgs.msg import AssignmentArray, QueueState, WarehouseReport
 
@@ -137,11 +138,27 @@ class WmsScheduler(Node):
 
     def wait_for_readers(self) -> None:
         """Before the first decision: wait until the sim (and the recorder) matched our
-        publishers, so no slot's decision or queue state is published into the void."""
+        publishers, so no slot's decision or queue state is published into the void.
+        Ctrl-C or SIGTERM ends the wait: rclpy's handlers only shut the context down (no
+        KeyboardInterrupt), so a wait that did not look outlasted them."""
         rec = self.opts["wait_for_recorder"]
         need = ((self.assign_pub, 2 if rec else 1), (self.queue_pub, 1 if rec else 0))
         end = time.monotonic() + self.opts["startup_timeout_s"]
-        while any(p.get_subscription_count() < n for p, n in need):
+
+        def missing() -> bool:
+            try:
+                return any(p.get_subscription_count() < n for p, n in need)
+            except _rclpy.RCLError:
+                if self.context.ok():
+                    raise
+                raise ExternalShutdownException() from None   # shut down meanwhile
+
+        if missing():
+            self.get_logger().info("waiting for the readers of assignments and queue "
+                                   f"(the sim{' and the recorder' if rec else ''})")
+        while missing():
+            if not self.context.ok():
+                raise ExternalShutdownException()
             if time.monotonic() > end:
                 self.get_logger().warning("readers of assignments/queue missing at start-up")
                 break
